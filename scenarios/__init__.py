@@ -1,0 +1,1 @@
+"""Scenario worlds. Nothing here imports ``capo`` or ``planners``."""

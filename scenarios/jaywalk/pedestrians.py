@@ -1,0 +1,232 @@
+"""The pedestrian model of Section V-A, vectorised over episodes x pedestrians.
+
+Each pedestrian walks its sidewalk towards a long-range goal drawn uniformly on that
+sidewalk (redrawn when reached). At every step it heads for a short-range goal 4 m
+along the path with a lateral offset that follows
+
+    beta_{t+1} = (1 - eps) * beta_t + N(0, sigma^2),
+
+avoids other pedestrians, sometimes pauses outside a shop, and sometimes decides to
+cross the road: the hazard of that decision rises when its velocity points to the
+road and rises greatly near the curb. Crossing is at 2 m/s, perpendicular to the road.
+Pedestrian *types* carry their own noise ``sigma``, commitment ``eps``, stopping
+chance and crossing propensity.
+
+The same :func:`step` is used by the simulation and by :func:`sample_futures` (the
+oracle); only the noise source differs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from .geometry import RoadGeometry
+from .noise import GeneratorNoise, Noise
+
+WALK, PAUSE, CROSS = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class PedestrianType:
+    """One kind of pedestrian."""
+
+    sigma: float  # [m] std of the lateral-offset noise per step
+    commitment: float  # [-] eps in [0, 1): pull of the lateral offset back to the path
+    stop_chance: float  # [-] probability of pausing when passing a shop door
+    cross_propensity: float  # [-] multiplier on the crossing hazard
+    share: float  # [-] relative frequency in the population
+
+
+DEFAULT_TYPES = (
+    PedestrianType(sigma=0.10, commitment=0.20, stop_chance=0.10, cross_propensity=0.5, share=0.4),  # purposeful
+    PedestrianType(sigma=0.25, commitment=0.08, stop_chance=0.35, cross_propensity=1.0, share=0.4),  # stroller
+    PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=2.5, share=0.2),  # erratic
+)
+
+
+@dataclass(frozen=True)
+class PedestrianConfig:
+    """Behaviour parameters. ``cross_rate`` is the one the test configuration raises."""
+
+    n_pedestrians: int = 40
+    speed_mean: float = 2.0  # [m/s] preferred walking speed
+    speed_std: float = 0.2  # [m/s]
+    lookahead: float = 4.0  # [m] distance of the short-range goal along the path
+    max_offset: float = 2.0  # [m] |beta| cap
+    goal_radius: float = 1.0  # [m] long-range goal counts as reached within this
+    avoid_radius: float = 1.0  # [m] other pedestrians closer than this repel
+    avoid_gain: float = 1.5  # [m/s] repulsion speed at contact
+    shop_radius: float = 1.0  # [m] |x - door| under which a pedestrian is "outside a shop"
+    pause_min: float = 2.0  # [s]
+    pause_max: float = 6.0  # [s]
+    pause_cooldown: float = 4.0  # [s] no new pause this long after one ends
+    cross_rate: float = 0.004  # [1/s] base crossing hazard on the sidewalk
+    cross_heading_gain: float = 4.0  # [-] hazard x (1 + gain * cos(angle to road)+)
+    cross_curb_gain: float = 30.0  # [-] hazard x (1 + gain * exp(-curb distance / scale))
+    curb_scale: float = 0.5  # [m]
+    cross_speed: float = 2.0  # [m/s]
+    types: tuple[PedestrianType, ...] = DEFAULT_TYPES
+
+
+@dataclass
+class PedestrianState:
+    """State of ``E`` episodes x ``M`` pedestrians. All tensors lead with ``[E, M]``."""
+
+    pos: Tensor  # [E, M, 2] m
+    vel: Tensor  # [E, M, 2] m/s
+    goal: Tensor  # [E, M, 2] long-range goal, m
+    beta: Tensor  # [E, M] lateral offset of the short-range goal, m
+    speed: Tensor  # [E, M] preferred speed, m/s
+    kind: Tensor  # [E, M] int64 index into the type table
+    side: Tensor  # [E, M] int64 sidewalk: 0 right, 1 left (target side while crossing)
+    mode: Tensor  # [E, M] int64 WALK / PAUSE / CROSS
+    timer: Tensor  # [E, M] s: pause time left (>0) or cooldown left (<0)
+
+    def repeat(self, k: int) -> "PedestrianState":
+        """[E, M] -> [E*K, M], each episode repeated K times consecutively."""
+        return PedestrianState(**{n: t.repeat_interleave(k, dim=0) for n, t in self.__dict__.items()})
+
+    def clone(self) -> "PedestrianState":
+        return PedestrianState(**{n: t.clone() for n, t in self.__dict__.items()})
+
+
+def _type_table(cfg: PedestrianConfig) -> Tensor:
+    """[n_types, 4]: sigma, commitment, per-door stop chance, crossing propensity."""
+    return torch.tensor([[t.sigma, t.commitment, t.stop_chance, t.cross_propensity] for t in cfg.types])
+
+
+def _sample_goals(geo: RoadGeometry, side: Tensor, u_x: Tensor, u_y: Tensor) -> Tensor:
+    lo, hi = geo.sidewalk_bounds(side)
+    x = geo.x_min + u_x * (geo.x_max - geo.x_min)
+    return torch.stack([x, lo + u_y * (hi - lo)], dim=-1)
+
+
+def spawn(geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise) -> PedestrianState:
+    """Pedestrians at uniform random sidewalk positions. Returns ``[E, M]`` state."""
+    m = cfg.n_pedestrians
+    u = noise.uniform(0, (m, 7))
+    side = (u[..., 0] < 0.5).long()
+    pos = _sample_goals(geo, side, u[..., 1], u[..., 2])
+    goal = _sample_goals(geo, side, u[..., 3], u[..., 4])
+    shares = torch.tensor([t.share for t in cfg.types])
+    kind = torch.bucketize(u[..., 5].contiguous(), torch.cumsum(shares / shares.sum(), 0)[:-1])
+    speed = (cfg.speed_mean + cfg.speed_std * noise.normal(1, (m,))).clamp(1.2, 2.8)
+    zeros = torch.zeros_like(speed)
+    return PedestrianState(pos=pos, vel=torch.zeros_like(pos), goal=goal, beta=zeros, speed=speed,
+                           kind=kind, side=side, mode=torch.zeros_like(side), timer=zeros.clone())
+
+
+def _unit(v: Tensor, eps: float = 1e-6) -> Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+
+def _avoidance(pos: Tensor, radius: float) -> Tensor:
+    """Sum of linear repulsions from neighbours closer than ``radius``; [E, M, 2], unitless."""
+    diff = pos[:, :, None, :] - pos[:, None, :, :]  # [E, M, M, 2]
+    dist = diff.norm(dim=-1)
+    strength = ((radius - dist) / radius).clamp_min(0.0)
+    strength = strength * (dist > 1e-6)  # no self-repulsion
+    return (strength[..., None] * _unit(diff)).sum(dim=2)
+
+
+def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise) -> PedestrianState:
+    """Advance every pedestrian by ``geo.dt``. Pure: returns a new state."""
+    dt = geo.dt
+    m = state.pos.shape[1]
+    table = _type_table(cfg)[state.kind]  # [E, M, 4]
+    sigma, commit, stop_chance, propensity = table.unbind(-1)
+    u = noise.uniform(2, (m, 6))
+    z = noise.normal(3, (m,))
+    walking, paused, crossing = state.mode == WALK, state.mode == PAUSE, state.mode == CROSS
+
+    # Walking: short-range goal 4 m along the path to the long-range goal, offset by beta.
+    to_goal = state.goal - state.pos
+    heading = _unit(to_goal)
+    normal = torch.stack([-heading[..., 1], heading[..., 0]], dim=-1)
+    beta = ((1.0 - commit) * state.beta + sigma * z).clamp(-cfg.max_offset, cfg.max_offset)
+    ahead = to_goal.norm(dim=-1).clamp(max=cfg.lookahead)
+    short_goal = state.pos + ahead[..., None] * heading + beta[..., None] * normal
+    v_walk = state.speed[..., None] * _unit(short_goal - state.pos)
+    v_walk = v_walk + cfg.avoid_gain * _avoidance(state.pos, cfg.avoid_radius)
+    lo, hi = geo.sidewalk_bounds(state.side)
+
+    # Crossing decision: hazard rises with heading to the road and, greatly, near the curb.
+    to_road = torch.where(state.side == 0, 1.0, -1.0)  # +y from the right sidewalk, -y from the left
+    cos_road = (v_walk[..., 1] * to_road / v_walk.norm(dim=-1).clamp_min(1e-6)).clamp_min(0.0)
+    curb_y = torch.where(state.side == 0, geo.y_curb_right, geo.y_curb_left)
+    curb_dist = (state.pos[..., 1] - curb_y).abs()
+    hazard = (cfg.cross_rate * propensity * (1.0 + cfg.cross_heading_gain * cos_road)
+              * (1.0 + cfg.cross_curb_gain * torch.exp(-curb_dist / cfg.curb_scale)))
+    start_cross = walking & (u[..., 0] < -torch.expm1(-hazard * dt))
+
+    # Pause outside a shop: the per-door chance spread over the steps spent passing the door.
+    doors = geo.shop_doors()
+    near_door = ((state.pos[..., 0:1] - doors).abs().min(dim=-1).values < cfg.shop_radius)
+    steps_at_door = 2.0 * cfg.shop_radius / (state.speed * dt)
+    p_stop = 1.0 - (1.0 - stop_chance) ** (1.0 / steps_at_door)
+    start_pause = walking & ~start_cross & near_door & (state.timer >= 0.0) & (u[..., 1] < p_stop)
+    pause_len = cfg.pause_min + u[..., 2] * (cfg.pause_max - cfg.pause_min)
+
+    # Velocities per mode.
+    # While crossing, ``side`` already names the target sidewalk.
+    cross_dir = torch.where(crossing, torch.where(state.side == 1, 1.0, -1.0), to_road)
+    v_cross = torch.stack([torch.zeros_like(cross_dir), cross_dir * cfg.cross_speed], dim=-1)
+    keep_walking = walking & ~start_cross & ~start_pause
+    now_crossing = crossing | start_cross
+    vel = torch.where(keep_walking[..., None], v_walk, torch.zeros_like(v_walk))
+    vel = torch.where(now_crossing[..., None], v_cross, vel)
+    pos = state.pos + vel * dt
+    y_clamped = torch.minimum(torch.maximum(pos[..., 1], lo), hi)
+    pos = torch.stack([pos[..., 0], torch.where(keep_walking, y_clamped, pos[..., 1])], dim=-1)
+
+    # Mode transitions.
+    timer = torch.where(start_pause, pause_len, state.timer)
+    timer = torch.where(paused, timer - dt, timer)
+    end_pause = paused & (timer <= 0.0)
+    timer = torch.where(end_pause, torch.full_like(timer, -cfg.pause_cooldown), timer)
+    timer = torch.where(keep_walking & (timer < 0.0), (timer + dt).clamp(max=0.0), timer)
+    side = torch.where(start_cross, 1 - state.side, state.side)
+    # A crosser arrives once it is fully on the far sidewalk.
+    far_lo, far_hi = geo.sidewalk_bounds(side)
+    arrived = now_crossing & (pos[..., 1] >= far_lo) & (pos[..., 1] <= far_hi)
+    mode = torch.where(start_pause, PAUSE, state.mode)
+    mode = torch.where(end_pause, WALK, mode)
+    mode = torch.where(start_cross, CROSS, mode)
+    mode = torch.where(arrived, WALK, mode)
+
+    # Long-range goal: redrawn when reached, and on arrival across the road.
+    reached = keep_walking & ((state.goal - pos).norm(dim=-1) < cfg.goal_radius)
+    new_goal = _sample_goals(geo, side, u[..., 3], u[..., 4])
+    redraw = reached | arrived
+    goal = torch.where(redraw[..., None], new_goal, state.goal)
+    beta = torch.where(keep_walking, beta, torch.where(arrived, torch.zeros_like(beta), state.beta))
+    return PedestrianState(pos=pos, vel=vel, goal=goal, beta=beta, speed=state.speed, kind=state.kind,
+                           side=side, mode=mode, timer=timer)
+
+
+def sample_futures(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, k: int, horizon: int,
+                   generator: torch.Generator) -> Tensor:
+    """K sampled futures of every pedestrian from ``state``: the oracle.
+
+    Runs :func:`step` itself on ``K`` copies of the state. Returns ``[E, M, K, T, 2]``.
+    """
+    e, m = state.pos.shape[:2]
+    sim = state.repeat(k)
+    noise = GeneratorNoise(e * k, generator)
+    out = torch.empty(e * k, m, horizon, 2)
+    for t in range(horizon):
+        sim = step(sim, geo, cfg, noise)
+        out[:, :, t] = sim.pos
+    return out.reshape(e, k, m, horizon, 2).transpose(1, 2)
+
+
+def test_time(cfg: PedestrianConfig, cross_multiplier: float) -> PedestrianConfig:
+    """The test configuration: the same pedestrians, crossing more often."""
+    return replace(cfg, cross_rate=cfg.cross_rate * cross_multiplier)
+
+
+__all__ = ["PedestrianConfig", "PedestrianState", "PedestrianType", "spawn", "step", "sample_futures",
+           "test_time", "WALK", "PAUSE", "CROSS"]

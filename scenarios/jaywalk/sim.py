@@ -1,0 +1,162 @@
+"""Batched closed-loop simulation of the jaywalking scenario.
+
+``E`` episodes run in lockstep. The ego drives the right lane from x = 0 for
+``route_length`` metres under an external longitudinal acceleration; pedestrians follow
+:mod:`scenarios.jaywalk.pedestrians` and never react to the ego (the paper's
+assumption), so an episode's pedestrians depend only on its seed.
+
+Episode ends: success (route completed), collision (ego footprint overlaps a
+pedestrian disc), timeout (more than ``max_time`` seconds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from .geometry import RoadGeometry
+from .noise import CounterNoise
+from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spawn, step
+
+RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
+OUTCOME_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
+
+
+@dataclass(frozen=True)
+class JaywalkConfig:
+    """Everything that defines the scenario. ``split`` only labels the configuration."""
+
+    geometry: RoadGeometry = field(default_factory=RoadGeometry)
+    pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
+    split: str = "train"
+    past_steps: int = 10  # [steps] history given to predictors (1 s), last = current
+    future_steps: int = 30  # [steps] prediction horizon (3 s)
+    warmup_steps: int = 20  # [steps] pedestrians walk this long before the ego starts
+    max_time: float = 60.0  # [s] timeout
+    observe_behind: float = 10.0  # [m] pedestrians this far behind the ego front are observed
+    observe_ahead: float = 80.0  # [m] ... and this far ahead
+    accel_min: float = -9.0  # [m/s^2] the vehicle's physical braking limit
+    accel_max: float = 4.0  # [m/s^2] the vehicle's physical acceleration limit
+    test_cross_multiplier: float = 4.0  # [-] crossing hazard at test time relative to train
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.max_time / self.geometry.dt))
+
+
+def jaywalk_config(split: str = "train", **overrides: object) -> JaywalkConfig:
+    """The train or test configuration; the test one raises the crossing hazard."""
+    if split not in ("train", "test"):
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    cfg = replace(JaywalkConfig(), **overrides) if overrides else JaywalkConfig()
+    if split == "test":
+        peds = replace(cfg.pedestrians, cross_rate=cfg.pedestrians.cross_rate * cfg.test_cross_multiplier)
+        cfg = replace(cfg, pedestrians=peds, split="test")
+    return cfg
+
+
+@dataclass
+class Observation:
+    """What the ego sees at one step. Leading axis ``E`` = episodes."""
+
+    ego: Tensor  # [E, 3] front-bumper x (m), speed (m/s), last acceleration (m/s^2)
+    ego_past: Tensor  # [E, P, 2] ego front-bumper positions, last = current
+    agents_past: Tensor  # [E, M, P, 2] pedestrian positions, last = current
+    mask: Tensor  # [E, M] bool, pedestrian within the observed range
+    pedestrians: PedestrianState  # hidden state, for the oracle only
+    active: Tensor  # [E] bool, episode still running
+
+
+class JaywalkSim:
+    """Lockstep simulation of ``len(seeds)`` episodes."""
+
+    def __init__(self, cfg: JaywalkConfig, seeds: Sequence[int]) -> None:
+        self.cfg = cfg
+        self.geo = cfg.geometry
+        self.n = len(seeds)
+        self.noise = CounterNoise(torch.as_tensor(list(seeds), dtype=torch.int64), step=-cfg.warmup_steps - 1)
+        self.peds = spawn(self.geo, cfg.pedestrians, self.noise)
+        self.ped_history: list[Tensor] = []  # [E, M, 2] per step; index warmup_steps-1 is t = 0
+        for w in range(cfg.warmup_steps):
+            self.noise.step = -cfg.warmup_steps + w
+            self.peds = step(self.peds, self.geo, cfg.pedestrians, self.noise)
+            self.ped_history.append(self.peds.pos)
+        self.t = 0
+        v0 = self.geo.speed_limit
+        self.x = torch.zeros(self.n)
+        self.v = torch.full((self.n,), v0)
+        self.a = torch.zeros(self.n)
+        p = cfg.past_steps
+        self.ego_history = [self.x - v0 * self.geo.dt * (p - 1 - i) for i in range(p)]
+        self.outcome = torch.full((self.n,), RUNNING, dtype=torch.int64)
+        self.steps_taken = torch.zeros(self.n, dtype=torch.int64)
+        self.end_x = torch.zeros(self.n)
+
+    @property
+    def active(self) -> Tensor:
+        return self.outcome == RUNNING
+
+    @property
+    def origin(self) -> int:
+        """Index in ``ped_history`` of the current step."""
+        return self.cfg.warmup_steps - 1 + self.t
+
+    def observe(self) -> Observation:
+        p = self.cfg.past_steps
+        hist = torch.stack(self.ped_history[-p:], dim=2)  # [E, M, P, 2]
+        ego_x = torch.stack(self.ego_history[-p:], dim=1)  # [E, P]
+        ego_past = torch.stack([ego_x, torch.full_like(ego_x, self.geo.ego_lane_center)], dim=-1)
+        rel = self.peds.pos[..., 0] - self.x[:, None]
+        mask = (rel >= -self.cfg.observe_behind) & (rel <= self.cfg.observe_ahead)
+        ego = torch.stack([self.x, self.v, self.a], dim=-1)
+        return Observation(ego=ego, ego_past=ego_past, agents_past=hist, mask=mask, pedestrians=self.peds,
+                           active=self.active)
+
+    def step_world(self) -> None:
+        """Advance the pedestrians only (used after the ego is done, to realise futures)."""
+        self.noise.step = self.t
+        self.peds = step(self.peds, self.geo, self.cfg.pedestrians, self.noise)
+        self.ped_history.append(self.peds.pos)
+        self.t += 1
+
+    def step(self, accel: Tensor) -> None:
+        """Apply ``accel [E]`` (m/s^2) to running episodes and advance the world by one step."""
+        dt = self.geo.dt
+        run = self.active
+        a = accel.detach().to(torch.float32).clamp(self.cfg.accel_min, self.cfg.accel_max)
+        v_new = (self.v + a * dt).clamp(0.0, self.geo.speed_limit)
+        a_eff = (v_new - self.v) / dt
+        x_new = self.x + 0.5 * (self.v + v_new) * dt
+        self.x = torch.where(run, x_new, self.x)
+        self.v = torch.where(run, v_new, self.v)
+        self.a = torch.where(run, a_eff, self.a)
+        self.ego_history.append(self.x)
+        self.step_world()
+        self.steps_taken += run.long()
+        collided = run & self.collisions(self.x, self.peds.pos)
+        succeeded = run & ~collided & (self.x >= self.geo.route_length)
+        timed_out = run & ~collided & ~succeeded & (self.steps_taken >= self.cfg.max_steps)
+        self.outcome = torch.where(collided, COLLISION, self.outcome)
+        self.outcome = torch.where(succeeded, SUCCESS, self.outcome)
+        self.outcome = torch.where(timed_out, TIMEOUT, self.outcome)
+
+    def collisions(self, ego_x: Tensor, ped_pos: Tensor) -> Tensor:
+        """Ego rectangle against pedestrian discs. ego_x [E], ped_pos [E, M, 2] -> [E] bool."""
+        lo, hi = self.geo.ego_band
+        px, py = ped_pos[..., 0], ped_pos[..., 1]
+        dx = torch.minimum(torch.maximum(px, (ego_x - self.geo.ego_length)[:, None]), ego_x[:, None]) - px
+        dy = py.clamp(lo, hi) - py
+        return ((dx**2 + dy**2) < self.geo.pedestrian_radius**2).any(dim=1)
+
+    def realised_futures(self, t: int) -> Tensor:
+        """Pedestrian positions after step ``t`` for ``future_steps`` steps: [E, M, T, 2]."""
+        start = self.cfg.warmup_steps + t
+        return torch.stack(self.ped_history[start:start + self.cfg.future_steps], dim=2)
+
+
+def oracle_sample(cfg: JaywalkConfig, peds: PedestrianState, k: int, generator: torch.Generator) -> Tensor:
+    """K futures per pedestrian from any pedestrian state: [E, M, K, T, 2]."""
+    return sample_futures(peds, cfg.geometry, cfg.pedestrians, k, cfg.future_steps, generator)
