@@ -83,9 +83,10 @@ def conflict_gaps(inp: PlannerInput, lateral_margin: float) -> Tensor:
     """Gap from the ego front bumper to every point of every agent that lies in its path.
 
     The current position is step 0, the predicted futures steps 1..T. A point
-    conflicts when it is inside the lateral band and not behind the ego's rear
-    bumper; a point beside the ego has gap 0. Masked agents and non-conflicting
-    points get ``NO_CONFLICT``. Differentiable in the x coordinates of the points.
+    conflicts when it is inside the lateral band and ahead of the front bumper; a
+    point beside or behind the ego is no reason to brake (braking cannot avoid it).
+    Masked agents and non-conflicting points get ``NO_CONFLICT``. Differentiable in
+    the x coordinates of the points.
 
     Returns ``[B, N, K, T + 1]`` metres.
     """
@@ -96,10 +97,9 @@ def conflict_gaps(inp: PlannerInput, lateral_margin: float) -> Tensor:
     ego_x = inp.ego[:, 0].to(points.dtype)[:, None, None, None]
     gap = points[..., 0] - ego_x
     in_band = (points[..., 1] >= lo) & (points[..., 1] <= hi)
-    ahead = gap >= -inp.road.ego_length
-    valid = in_band & ahead & inp.mask[:, :, None, None] & torch.isfinite(gap)
+    valid = in_band & (gap >= 0.0) & inp.mask[:, :, None, None] & torch.isfinite(gap)
     safe_gap = torch.where(valid, gap, torch.zeros_like(gap))  # keep NaN/inf out of the graph
-    return torch.where(valid, safe_gap.clamp_min(0.0), torch.full_like(gap, NO_CONFLICT))
+    return torch.where(valid, safe_gap, torch.full_like(gap, NO_CONFLICT))
 
 
 def closest_conflict(inp: PlannerInput, lateral_margin: float) -> Tensor:

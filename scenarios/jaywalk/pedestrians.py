@@ -63,9 +63,9 @@ class PedestrianConfig:
     pause_min: float = 2.0  # [s]
     pause_max: float = 6.0  # [s]
     pause_cooldown: float = 4.0  # [s] no new pause this long after one ends
-    cross_rate: float = 0.004  # [1/s] base crossing hazard on the sidewalk
+    cross_rate: float = 0.002  # [1/s] base crossing hazard on the sidewalk
     cross_heading_gain: float = 4.0  # [-] hazard x (1 + gain * cos(angle to road)+)
-    cross_curb_gain: float = 30.0  # [-] hazard x (1 + gain * exp(-curb distance / scale))
+    cross_curb_gain: float = 10.0  # [-] hazard x (1 + gain * exp(-curb distance / scale))
     curb_scale: float = 0.5  # [m]
     cross_speed: float = 2.0  # [m/s]
     types: tuple[PedestrianType, ...] = DEFAULT_TYPES
@@ -88,6 +88,10 @@ class PedestrianState:
     def repeat(self, k: int) -> "PedestrianState":
         """[E, M] -> [E*K, M], each episode repeated K times consecutively."""
         return PedestrianState(**{n: t.repeat_interleave(k, dim=0) for n, t in self.__dict__.items()})
+
+    def select(self, idx: Tensor | slice) -> "PedestrianState":
+        """Sub-batch along the episode axis."""
+        return PedestrianState(**{n: t[idx] for n, t in self.__dict__.items()})
 
     def clone(self) -> "PedestrianState":
         return PedestrianState(**{n: t.clone() for n, t in self.__dict__.items()})
@@ -123,17 +127,39 @@ def _unit(v: Tensor, eps: float = 1e-6) -> Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
-def _avoidance(pos: Tensor, radius: float) -> Tensor:
-    """Sum of linear repulsions from neighbours closer than ``radius``; [E, M, 2], unitless."""
-    diff = pos[:, :, None, :] - pos[:, None, :, :]  # [E, M, M, 2]
+def _avoidance(pos: Tensor, radius: float, window: int = 3) -> Tensor:
+    """Sum of linear repulsions from neighbours closer than ``radius``; [E, M, 2], unitless.
+
+    Neighbours are looked for among the ``window`` nearest pedestrians on each side in
+    x order, which finds every neighbour unless more than ``window`` pedestrians share
+    one metre of road, and costs O(M * window) instead of O(M^2).
+    """
+    e, m = pos.shape[:2]
+    w = min(window, m - 1)
+    if w <= 0:
+        return torch.zeros_like(pos)
+    order = pos[..., 0].argsort(dim=1)  # [E, M]
+    sorted_pos = pos.gather(1, order[..., None].expand(-1, -1, 2))
+    offsets = torch.cat([torch.arange(-w, 0), torch.arange(1, w + 1)])  # [2w]
+    nb = (torch.arange(m)[:, None] + offsets).clamp(0, m - 1)  # [M, 2w] indices into the sorted order
+    valid = (torch.arange(m)[:, None] + offsets >= 0) & (torch.arange(m)[:, None] + offsets < m)
+    diff = sorted_pos[:, :, None, :] - sorted_pos[:, nb]  # [E, M, 2w, 2]
     dist = diff.norm(dim=-1)
-    strength = ((radius - dist) / radius).clamp_min(0.0)
-    strength = strength * (dist > 1e-6)  # no self-repulsion
-    return (strength[..., None] * _unit(diff)).sum(dim=2)
+    strength = ((radius - dist) / radius).clamp_min(0.0) * valid * (dist > 1e-6)
+    push_sorted = (strength[..., None] * diff / dist.clamp_min(1e-6)[..., None]).sum(dim=2)
+    return torch.zeros_like(pos).scatter_(1, order[..., None].expand(-1, -1, 2), push_sorted)
 
 
-def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise) -> PedestrianState:
-    """Advance every pedestrian by ``geo.dt``. Pure: returns a new state."""
+def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise,
+         obstacles: Tensor | None = None) -> PedestrianState:
+    """Advance every pedestrian by ``geo.dt``. Pure: returns a new state.
+
+    obstacles: optional ``[E, 4]`` rectangles (x_lo, x_hi, y_lo, y_hi) in metres that a
+    pedestrian will not step into: it waits instead. The simulation passes the ego's
+    footprint so that pedestrians do not walk into the side of the car; pedestrians
+    still never anticipate the car's *motion* (the paper's assumption), so the oracle
+    passes none.
+    """
     dt = geo.dt
     m = state.pos.shape[1]
     table = _type_table(cfg)[state.kind]  # [E, M, 4]
@@ -164,7 +190,7 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
 
     # Pause outside a shop: the per-door chance spread over the steps spent passing the door.
     doors = geo.shop_doors()
-    near_door = ((state.pos[..., 0:1] - doors).abs().min(dim=-1).values < cfg.shop_radius)
+    near_door = (state.pos[..., 0:1] - doors).abs().amin(dim=-1) < cfg.shop_radius
     steps_at_door = 2.0 * cfg.shop_radius / (state.speed * dt)
     p_stop = 1.0 - (1.0 - stop_chance) ** (1.0 / steps_at_door)
     start_pause = walking & ~start_cross & near_door & (state.timer >= 0.0) & (u[..., 1] < p_stop)
@@ -179,6 +205,12 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     vel = torch.where(keep_walking[..., None], v_walk, torch.zeros_like(v_walk))
     vel = torch.where(now_crossing[..., None], v_cross, vel)
     pos = state.pos + vel * dt
+    if obstacles is not None:
+        o = obstacles[:, None, :]
+        inside = ((pos[..., 0] > o[..., 0]) & (pos[..., 0] < o[..., 1])
+                  & (pos[..., 1] > o[..., 2]) & (pos[..., 1] < o[..., 3]))
+        vel = torch.where(inside[..., None], torch.zeros_like(vel), vel)
+        pos = torch.where(inside[..., None], state.pos, pos)
     y_clamped = torch.minimum(torch.maximum(pos[..., 1], lo), hi)
     pos = torch.stack([pos[..., 0], torch.where(keep_walking, y_clamped, pos[..., 1])], dim=-1)
 

@@ -41,6 +41,7 @@ class JaywalkConfig:
     accel_min: float = -9.0  # [m/s^2] the vehicle's physical braking limit
     accel_max: float = 4.0  # [m/s^2] the vehicle's physical acceleration limit
     test_cross_multiplier: float = 4.0  # [-] crossing hazard at test time relative to train
+    pedestrian_clearance: float = 0.8  # [m] pedestrians do not step within this of the ego's footprint
 
     @property
     def max_steps(self) -> int:
@@ -115,10 +116,17 @@ class JaywalkSim:
         return Observation(ego=ego, ego_past=ego_past, agents_past=hist, mask=mask, pedestrians=self.peds,
                            active=self.active)
 
+    def ego_footprints(self, clearance: float) -> Tensor:
+        """[E, 4] ego rectangles (x_lo, x_hi, y_lo, y_hi) grown by ``clearance`` metres."""
+        lo, hi = self.geo.ego_band
+        return torch.stack([self.x - self.geo.ego_length - clearance, self.x + clearance,
+                            torch.full_like(self.x, lo - clearance), torch.full_like(self.x, hi + clearance)], dim=-1)
+
     def step_world(self) -> None:
-        """Advance the pedestrians only (used after the ego is done, to realise futures)."""
+        """Advance the pedestrians only (also used after the ego is done, to realise futures)."""
         self.noise.step = self.t
-        self.peds = step(self.peds, self.geo, self.cfg.pedestrians, self.noise)
+        footprints = self.ego_footprints(self.cfg.pedestrian_clearance)
+        self.peds = step(self.peds, self.geo, self.cfg.pedestrians, self.noise, obstacles=footprints)
         self.ped_history.append(self.peds.pos)
         self.t += 1
 

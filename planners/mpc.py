@@ -1,0 +1,284 @@
+"""Longitudinal MPC with time-indexed, slackened stop constraints from the predictions.
+
+The parametric QP is built once per (horizon, dt, speed limit) with CasADi; its constant
+``P``, ``A`` and the CasADi function ``p -> (q, l, u)`` feed one ``osqp.OSQP`` object that is
+set up once and re-solved per scene (``update`` + warm start + polish). Not differentiable in torch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .base import NO_CONFLICT, PlannerInput, conflict_gaps
+
+OSQP_INF = 1.0e30  # OSQP treats bounds at or beyond this as infinite
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Weights, limits and solver settings of the MPC. Costs are summed over the horizon steps."""
+
+    a_min: float = -8.0  # [m/s^2] hardest braking; also the output of a failed solve
+    a_max: float = 2.0  # [m/s^2]
+    j_max: float = 30.0  # [m/s^3] |a_k - a_{k-1}| <= j_max dt (soft on the first step)
+    w_speed: float = 1.0  # [1/(m/s)^2] on (v_k - v_ref)^2
+    w_accel: float = 0.2  # [1/(m/s^2)^2] on a_k^2
+    w_jerk: float = 0.02  # [1/(m/s^3)^2] on ((a_k - a_{k-1}) / dt)^2
+    w_slack: float = 1.0e3  # [1/m] linear price of a violated stop / first-step jerk row (exact penalty)
+    w_slack_quad: float = 10.0  # [1/m^2] small quadratic price on the slacks (strict convexity)
+    min_gap: float = 2.0  # [m] the ego stays this far behind a predicted conflict
+    lateral_margin: float = 0.3  # [m] extra clearance beside the ego footprint
+    speed_tolerance: float = 0.1  # [m/s] v_k <= speed_limit + tolerance (or <= v_0 when already above)
+    terminal_decel: float = 6.0  # [m/s^2] b of the terminal "can still stop" row
+    drop_implied: bool = True  # presolve: drop stop rows implied by a later row (class docstring)
+    condensed: bool = False  # True: eliminate s, v (a and slacks only); False: keep them + dynamics rows
+    eps_abs: float = 1.0e-3  # [-] OSQP tolerance of the first pass (a polished answer is exact)
+    eps_rel: float = 1.0e-3  # [-]
+    eps_refine: float = 1.0e-7  # [-] tolerance of the continued solve when polishing fails
+    max_iter: int = 4000  # [-] OSQP iteration cap per pass; hitting it counts as a failure
+    polish: bool = True  # [-] OSQP solution polishing (active-set refinement)
+    warm_start: bool = True  # [-] start each solve from the previous scene's solution (else from 0)
+
+
+class _QP:
+    """One horizon's parametric QP ``min 0.5 x'Px + q(p)'x  s.t.  l(p) <= A x <= u(p)``, one OSQP object.
+
+    Parameters ``p = (v0, a_prev, v_ref, D_1..D_H, D_end)`` (``D_t`` the bound of stop row ``t``,
+    ``D_end`` that of the terminal row; OSQP_INF = inactive). Decision variables
+    ``x = (a_0..a_{H-1}, [v_1..v_H, s_1..s_H,] sigma_1..sigma_H, sigma_T, sigma_j)``.
+    """
+
+    def __init__(self, c: MPCConfig, horizon: int, dt: float, speed_limit: float) -> None:
+        import casadi as ca
+        import osqp
+        from scipy import sparse
+
+        h = horizon
+        p = ca.SX.sym("p", h + 4)
+        v0, a_prev, v_ref, d, d_end = p[0], p[1], p[2], p[3 : h + 3], p[h + 3]
+        a_prev = ca.fmin(ca.fmax(a_prev, c.a_min), c.a_max)  # an out-of-bounds a_{-1} is clipped
+        a = ca.SX.sym("a", h)
+        sig = ca.SX.sym("sig", h)
+        sig_t = ca.SX.sym("sig_T")
+        sig_j = ca.SX.sym("sig_j")
+        rows: list[tuple[Any, Any, Any]] = []  # (g(x, p), lower, upper): lower <= g <= upper, g linear in x
+        if c.condensed:
+            v_list, s_list = [], []
+            vk, sk = v0, 0
+            for k in range(h):  # exact double-integrator steps; states become affine maps of a
+                sk = sk + vk * dt + 0.5 * a[k] * dt**2
+                vk = vk + a[k] * dt
+                v_list.append(vk)
+                s_list.append(sk)
+            v, s = ca.vertcat(*v_list), ca.vertcat(*s_list)
+            x = ca.vertcat(a, sig, sig_t, sig_j)
+        else:
+            v = ca.SX.sym("v", h)
+            s = ca.SX.sym("s", h)
+            x = ca.vertcat(a, v, s, sig, sig_t, sig_j)
+            for k in range(h):
+                vp, sp = (v0, 0) if k == 0 else (v[k - 1], s[k - 1])
+                rows.append((v[k] - vp - a[k] * dt, 0, 0))
+                rows.append((s[k] - sp - vp * dt - 0.5 * a[k] * dt**2, 0, 0))
+        t_stop = speed_limit / (2.0 * c.terminal_decel)  # v^2 / (2b) <= v t_stop for 0 <= v <= speed_limit
+        for k in range(h):
+            rows.append((a[k], c.a_min, c.a_max))
+        rows.append((a[0] - sig_j, -OSQP_INF, a_prev + c.j_max * dt))
+        rows.append((a[0] + sig_j, a_prev - c.j_max * dt, OSQP_INF))
+        for k in range(1, h):
+            rows.append((a[k] - a[k - 1], -c.j_max * dt, c.j_max * dt))
+        v_cap = ca.fmax(v_ref + c.speed_tolerance, v0)  # a = 0 is always feasible
+        for k in range(h):
+            rows.append((v[k], 0, v_cap))
+        for k in range(h):
+            rows.append((s[k] - sig[k], -OSQP_INF, d[k] - c.min_gap))
+        rows.append((s[h - 1] + t_stop * v[h - 1] - sig_t, -OSQP_INF, d_end - c.min_gap))
+        slacks = ca.vertcat(sig, sig_t, sig_j)
+        for k in range(slacks.shape[0]):
+            rows.append((slacks[k], 0, OSQP_INF))
+
+        jerk = ca.vertcat(a[0] - a_prev, a[1:] - a[:-1]) / dt
+        cost = (
+            c.w_speed * ca.sumsqr(v - v_ref)
+            + c.w_accel * ca.sumsqr(a)
+            + c.w_jerk * ca.sumsqr(jerk)
+            + c.w_slack * ca.sum1(slacks)
+            + c.w_slack_quad * ca.sumsqr(slacks)
+        )
+        g = ca.vertcat(*[r[0] for r in rows])
+        lo = ca.vertcat(*[r[1] for r in rows])
+        hi = ca.vertcat(*[r[2] for r in rows])
+        hess, grad = ca.hessian(cost, x)
+        jac = ca.jacobian(g, x)
+        if any(ca.depends_on(m, z) for m in (hess, jac) for z in (x, p)):
+            raise AssertionError("the MPC problem is not a QP with constant P and A")
+        zero = ca.DM.zeros(x.shape[0])
+        g0 = ca.substitute(g, x, zero)
+        self.qlu = ca.Function("qlu", [p], [ca.substitute(grad, x, zero), lo - g0, hi - g0])
+        hess_dm, jac_dm = ca.Function("mats", [p], [hess, jac])(ca.DM.zeros(p.shape[0]))
+        self.P = sparse.triu(sparse.csc_matrix(hess_dm.sparse()), format="csc")
+        self.A = sparse.csc_matrix(jac_dm.sparse())
+        self.n, self.m, self.n_param = self.A.shape[1], self.A.shape[0], p.shape[0]
+        self._maps: dict[int, Any] = {}
+        q0, l0, u0 = (np.asarray(z).ravel() for z in self.qlu(ca.DM.zeros(p.shape[0])))
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            self.P, q0, self.A, l0, u0,
+            eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter, polishing=c.polish,
+            warm_starting=True,  # cold starts are explicit (reset), so a refine pass can continue
+            adaptive_rho_interval=25,  # fixed, so the iterates do not depend on timing
+            check_dualgap=False,  # the duality-gap test stalls near-degenerate stops (max_iter)
+            verbose=False,
+        )  # fmt: skip
+        self.solved = int(osqp.SolverStatus.OSQP_SOLVED)
+        self._x0, self._y0 = np.zeros(self.n), np.zeros(self.m)
+
+    def vectors(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]``: one CasADi call for the batch."""
+        b = params.shape[0]
+        f = self._maps.get(b)
+        if f is None:
+            f = self.qlu if b == 1 else self.qlu.map(b)
+            if len(self._maps) < 16:
+                self._maps[b] = f
+        out = f(params.T)
+        # C-contiguous rows: OSQP's bindings read the raw buffer of what they are given
+        return tuple(np.ascontiguousarray(np.asarray(z).T) for z in out)  # type: ignore[return-value]
+
+    def reset(self) -> None:
+        """Next solve starts from x = 0, y = 0."""
+        self.solver.warm_start(x=self._x0, y=self._y0)
+
+
+class MPCPlanner:
+    """Longitudinal MPC: track the speed limit, stay behind every predicted conflict (time-indexed, soft).
+
+    State ``(s, v)``: ego front-bumper displacement from now (m) and speed; input ``a_k``; exact
+    double-integrator steps of ``dt = road.dt`` over ``H = T`` steps (the prediction length):
+    ``s_{k+1} = s_k + v_k dt + a_k dt^2 / 2``, ``v_{k+1} = v_k + a_k dt``. Minimise
+
+    ``sum_k w_v (v_k - v_ref)^2 + w_a a_k^2 + w_j ((a_k - a_{k-1}) / dt)^2 + sum_i w_s sigma_i + w_s2 sigma_i^2``
+
+    subject to ``a_min <= a_k <= a_max``, ``|a_k - a_{k-1}| <= j_max dt`` (the first step soft with
+    ``sigma_j``, ``a_{-1}`` = ego's last acceleration clipped into bounds), ``0 <= v_k <= max(v_ref +
+    tol, v_0)`` and, with ``D_t`` the closest conflict over agents and samples at step ``t`` (0 = now)
+    and ``D'_t = min_{t' <= t} D_{t'}`` (sticky: once predicted in the path, a point blocks the rest of
+    the horizon), ``s_t <= D'_t - min_gap + sigma_t`` for ``t = 1..H`` and the linear terminal row
+    ``s_H + t_stop v_H <= D'_H - min_gap + sigma_T``, ``t_stop = v_limit / (2 b)``: since
+    ``v^2 / (2b) <= v t_stop`` for ``0 <= v <= v_limit`` the ego can still stop before the conflict
+    braking at ``b``. Rows with ``D'_t`` = NO_CONFLICT are inactive (infinite bound). Returns ``a_0``.
+
+    Presolve (``drop_implied``): ``v >= 0`` makes ``s_t`` non-decreasing, so of a run of equal
+    ``D'_t`` only its last row binds, and the terminal row implies the last run; the others are
+    switched off. Exact whenever the stop rows can be met; if they cannot, the slack is priced once
+    per run instead of once per step.
+
+    Solver: the states are kept with dynamics rows (sparse; OSQP needs several times fewer
+    iterations than on the condensed, dense form, see ``benchmarks/mpc.py``). Each scene is solved
+    at ``eps_abs``/``eps_rel`` and polished; if polishing fails the solve continues at
+    ``eps_refine``. A failed solve (not ``solved``, or NaN) returns ``a_min`` and increments
+    ``fallbacks``; ``solves`` counts scenes sent to OSQP, ``solver_time`` sums OSQP's run time (s).
+
+    Example:
+        >>> planner = MPCPlanner(w_jerk=0.05)
+        >>> accel = planner.plan(inp)  # [B] m/s^2
+    """
+
+    differentiable: ClassVar[bool] = False
+
+    def __init__(self, config: MPCConfig | None = None, **overrides: Any) -> None:
+        self.config = MPCConfig(**{**asdict(config or MPCConfig()), **overrides})
+        self.solves = 0
+        self.fallbacks = 0
+        self.solver_time = 0.0  # [s]
+        self._qps: dict[tuple[int, float, float], _QP] = {}
+
+    def spec(self) -> dict[str, Any]:
+        return {"name": "mpc", "config": asdict(self.config)}
+
+    def __getstate__(self) -> dict[str, Any]:
+        # CasADi and OSQP objects do not pickle; they are rebuilt lazily from the config
+        return {"config": self.config, "solves": self.solves, "fallbacks": self.fallbacks, "solver_time": self.solver_time}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._qps = {}
+
+    def qp(self, horizon: int, dt: float, speed_limit: float) -> _QP:
+        """The cached QP of one (horizon, dt, speed limit), built on first use."""
+        key = (int(horizon), float(dt), float(speed_limit))
+        qp = self._qps.get(key)
+        if qp is None:
+            qp = self._qps[key] = _QP(self.config, *key)
+        return qp
+
+    def parameters(self, inp: PlannerInput) -> np.ndarray:
+        """QP parameters ``[B, H + 4]`` float64: ``v0, a_prev, v_ref, D_1..D_H, D_end`` (see ``_QP``)."""
+        with torch.no_grad():
+            b, horizon = inp.batch_size, inp.futures.shape[3]
+            gaps = conflict_gaps(inp, self.config.lateral_margin).to(torch.float64)
+            if gaps.numel():
+                d = gaps.flatten(1, 2).amin(dim=1)  # [B, T+1] closest conflict per step
+            else:
+                d = torch.full((b, horizon + 1), NO_CONFLICT, dtype=torch.float64)
+            d = torch.cummin(d, dim=1).values[:, 1:]  # sticky D'_1..D'_H
+            d = torch.where(d >= NO_CONFLICT, torch.full_like(d, OSQP_INF), d)
+            d_end = d[:, -1:]
+            if self.config.drop_implied:
+                keep = torch.cat([d[:, :-1] < d[:, 1:], torch.zeros_like(d[:, :1], dtype=torch.bool)], 1)
+                d = torch.where(keep, d, torch.full_like(d, OSQP_INF))
+            ego = inp.ego.detach().to(torch.float64)
+            v_ref = torch.full_like(ego[:, 1], inp.road.speed_limit)
+            head = torch.stack([ego[:, 1].clamp_min(0.0), ego[:, 2], v_ref], 1)
+            return torch.cat([head, d, d_end], dim=1).cpu().numpy()
+
+    @torch.no_grad()
+    def plan(self, inp: PlannerInput) -> Tensor:
+        """inp -> ``[B]`` acceleration (m/s^2), dtype of ``inp.futures``; a failed solve gives ``a_min``."""
+        c = self.config
+        b, horizon = inp.batch_size, inp.futures.shape[3]
+        out = np.full(b, c.a_min)
+        if b == 0:
+            return torch.as_tensor(out, dtype=inp.futures.dtype)
+        ok = np.isfinite(inp.ego.detach().to(torch.float64).cpu().numpy()).all(axis=1)
+        if horizon == 0:
+            ok[:] = False
+        self.fallbacks += int((~ok).sum())
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            qp = self.qp(horizon, inp.road.dt, inp.road.speed_limit)
+            q, lo, hi = qp.vectors(self.parameters(inp.index(torch.as_tensor(idx))))
+            for j, i in enumerate(idx):
+                out[i] = self._solve(qp, q[j], lo[j], hi[j])
+        return torch.as_tensor(out, dtype=inp.futures.dtype)
+
+    def _solve(self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        c = self.config
+        self.solves += 1
+        try:
+            if not c.warm_start:
+                qp.reset()
+            qp.solver.update(q=q, l=lo, u=hi)
+            res = qp.solver.solve(raise_error=False)
+            self.solver_time += float(res.info.run_time)
+            if c.polish and int(res.info.status_val) == qp.solved and int(res.info.status_polish) != 1:
+                qp.solver.update_settings(eps_abs=c.eps_refine, eps_rel=c.eps_refine)
+                try:  # continue from the unpolished iterate
+                    res = qp.solver.solve(raise_error=False)
+                    self.solver_time += float(res.info.run_time)
+                finally:
+                    qp.solver.update_settings(eps_abs=c.eps_abs, eps_rel=c.eps_rel)
+            a0 = float(res.x[0])
+            if int(res.info.status_val) == qp.solved and math.isfinite(a0):
+                return min(max(a0, c.a_min), c.a_max)
+        except Exception:  # noqa: BLE001 - a solver error is a failed solve, never an exception
+            pass
+        self.fallbacks += 1
+        qp.reset()  # a failed iterate must not seed the next scene
+        return c.a_min
