@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import torch
 from torch import Tensor
@@ -92,9 +92,18 @@ class _Accumulator:
         self.planner_fallbacks, self.prediction_fallbacks = z(), z()
 
 
+class Recorder(Protocol):
+    """Watches a closed-loop run (used to record expert data)."""
+
+    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None: ...
+
+    def finish(self, sim: JaywalkSim) -> None: ...
+
+
 def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: Sequence[int], k: int,
-                 on_step: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
-    """Run ``len(seeds)`` test episodes in lockstep. Returns one row per episode.
+                 on_step: Callable[[int], None] | None = None,
+                 recorder: Recorder | None = None) -> list[dict[str, Any]]:
+    """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
     Row keys: ``episode_seed, outcome, steps, distance, speed, jerk, ade, fde,
     control_error, planner_fallbacks, prediction_fallbacks`` (ADE/FDE NaN when no
@@ -117,6 +126,8 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
         idx = sim.active.nonzero().squeeze(1)
         obs = sim.observe()
         batch = observation_batch(obs, road, idx)
+        if recorder is not None:
+            recorder.record(sim, idx, batch)
         try:
             with torch.no_grad():
                 futures = predictor.sample(batch, k).detach().to(torch.float32)
@@ -144,6 +155,8 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
     for _ in range(horizon):  # let the pedestrians realise the last predictions
         sim.step_world()
     flush(sim.t)
+    if recorder is not None:
+        recorder.finish(sim)
 
     rows = []
     for e in range(n):

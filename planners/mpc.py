@@ -36,7 +36,6 @@ class MPCConfig:
     lateral_margin: float = 0.3  # [m] extra clearance beside the ego footprint
     speed_tolerance: float = 0.1  # [m/s] v_k <= speed_limit + tolerance (or <= v_0 when already above)
     terminal_decel: float = 6.0  # [m/s^2] b of the terminal "can still stop" row
-    drop_implied: bool = True  # presolve: drop stop rows implied by a later row (class docstring)
     condensed: bool = False  # True: eliminate s, v (a and slacks only); False: keep them + dynamics rows
     eps_abs: float = 1.0e-3  # [-] OSQP tolerance of the first pass (a polished answer is exact)
     eps_rel: float = 1.0e-3  # [-]
@@ -49,8 +48,8 @@ class MPCConfig:
 class _QP:
     """One horizon's parametric QP ``min 0.5 x'Px + q(p)'x  s.t.  l(p) <= A x <= u(p)``, one OSQP object.
 
-    Parameters ``p = (v0, a_prev, v_ref, D_1..D_H, D_end)`` (``D_t`` the bound of stop row ``t``,
-    ``D_end`` that of the terminal row; OSQP_INF = inactive). Decision variables
+    Parameters ``p = (v0, a_prev, v_ref, D'_1..D'_H)`` (OSQP_INF where there is no conflict).
+    Decision variables
     ``x = (a_0..a_{H-1}, [v_1..v_H, s_1..s_H,] sigma_1..sigma_H, sigma_T, sigma_j)``.
     """
 
@@ -60,8 +59,8 @@ class _QP:
         from scipy import sparse
 
         h = horizon
-        p = ca.SX.sym("p", h + 4)
-        v0, a_prev, v_ref, d, d_end = p[0], p[1], p[2], p[3 : h + 3], p[h + 3]
+        p = ca.SX.sym("p", h + 3)
+        v0, a_prev, v_ref, d = p[0], p[1], p[2], p[3:]
         a_prev = ca.fmin(ca.fmax(a_prev, c.a_min), c.a_max)  # an out-of-bounds a_{-1} is clipped
         a = ca.SX.sym("a", h)
         sig = ca.SX.sym("sig", h)
@@ -98,7 +97,7 @@ class _QP:
             rows.append((v[k], 0, v_cap))
         for k in range(h):
             rows.append((s[k] - sig[k], -OSQP_INF, d[k] - c.min_gap))
-        rows.append((s[h - 1] + t_stop * v[h - 1] - sig_t, -OSQP_INF, d_end - c.min_gap))
+        rows.append((s[h - 1] + t_stop * v[h - 1] - sig_t, -OSQP_INF, d[h - 1] - c.min_gap))
         slacks = ca.vertcat(sig, sig_t, sig_j)
         for k in range(slacks.shape[0]):
             rows.append((slacks[k], 0, OSQP_INF))
@@ -174,11 +173,6 @@ class MPCPlanner:
     ``v^2 / (2b) <= v t_stop`` for ``0 <= v <= v_limit`` the ego can still stop before the conflict
     braking at ``b``. Rows with ``D'_t`` = NO_CONFLICT are inactive (infinite bound). Returns ``a_0``.
 
-    Presolve (``drop_implied``): ``v >= 0`` makes ``s_t`` non-decreasing, so of a run of equal
-    ``D'_t`` only its last row binds, and the terminal row implies the last run; the others are
-    switched off. Exact whenever the stop rows can be met; if they cannot, the slack is priced once
-    per run instead of once per step.
-
     Solver: the states are kept with dynamics rows (sparse; OSQP needs several times fewer
     iterations than on the condensed, dense form, see ``benchmarks/mpc.py``). Each scene is solved
     at ``eps_abs``/``eps_rel`` and polished; if polishing fails the solve continues at
@@ -219,7 +213,7 @@ class MPCPlanner:
         return qp
 
     def parameters(self, inp: PlannerInput) -> np.ndarray:
-        """QP parameters ``[B, H + 4]`` float64: ``v0, a_prev, v_ref, D_1..D_H, D_end`` (see ``_QP``)."""
+        """QP parameters ``[B, H + 3]`` float64: ``v0, a_prev, v_ref, D'_1..D'_H`` (see ``_QP``)."""
         with torch.no_grad():
             b, horizon = inp.batch_size, inp.futures.shape[3]
             gaps = conflict_gaps(inp, self.config.lateral_margin).to(torch.float64)
@@ -229,14 +223,10 @@ class MPCPlanner:
                 d = torch.full((b, horizon + 1), NO_CONFLICT, dtype=torch.float64)
             d = torch.cummin(d, dim=1).values[:, 1:]  # sticky D'_1..D'_H
             d = torch.where(d >= NO_CONFLICT, torch.full_like(d, OSQP_INF), d)
-            d_end = d[:, -1:]
-            if self.config.drop_implied:
-                keep = torch.cat([d[:, :-1] < d[:, 1:], torch.zeros_like(d[:, :1], dtype=torch.bool)], 1)
-                d = torch.where(keep, d, torch.full_like(d, OSQP_INF))
             ego = inp.ego.detach().to(torch.float64)
             v_ref = torch.full_like(ego[:, 1], inp.road.speed_limit)
             head = torch.stack([ego[:, 1].clamp_min(0.0), ego[:, 2], v_ref], 1)
-            return torch.cat([head, d, d_end], dim=1).cpu().numpy()
+            return torch.cat([head, d], dim=1).cpu().numpy()
 
     @torch.no_grad()
     def plan(self, inp: PlannerInput) -> Tensor:

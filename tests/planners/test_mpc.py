@@ -57,7 +57,7 @@ def random_scene(rng: np.random.Generator, t: int = 30) -> PlannerInput:
 
 
 def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
-    """First control and largest slack of the MPC problem (every stop row kept), re-derived here."""
+    """First control and largest slack of the MPC problem, re-derived here from the docstring."""
     h, dt, vl = inp.futures.shape[3], inp.road.dt, inp.road.speed_limit
     v0 = max(float(inp.ego[0, 1]), 0.0)
     a_prev = min(max(float(inp.ego[0, 2]), c.a_min), c.a_max)
@@ -139,19 +139,16 @@ def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
 
 def test_first_control_matches_independent_scipy_qp() -> None:
     rng = np.random.default_rng(7)
-    full = MPCPlanner(drop_implied=False)
-    presolved = MPCPlanner()
+    planner = MPCPlanner()
     scenes = [random_scene(rng) for _ in range(10)]
     scenes += [static_agent(40.0, 20.0), static_agent(12.0, 18.0, -2.0), static_agent(1e3, 15.0, 9.0, y=9.0)]
-    feasible = 0
+    slacks = []
     for s in scenes:
-        a_ref, slack = reference(s, full.config)
-        assert abs(float(full.plan(s)[0]) - a_ref) < 1e-3
-        if slack < 1e-6:  # the presolve drops implied rows: exact when the stop rows can be met
-            feasible += 1
-            assert abs(float(presolved.plan(s)[0]) - a_ref) < 1e-3
-    assert feasible >= 5
-    assert full.fallbacks == 0 and presolved.fallbacks == 0
+        a_ref, slack = reference(s, planner.config)
+        slacks.append(slack)
+        assert abs(float(planner.plan(s)[0]) - a_ref) < 1e-3
+    assert min(slacks) < 1e-6 < max(slacks)  # both met and violated stop rows are covered
+    assert planner.fallbacks == 0
 
 
 def rollout(planner: MPCPlanner, x_agent: float, v: float, steps: int, y: float = 1.75) -> tuple[list[float], list[float], list[float]]:

@@ -1,0 +1,180 @@
+"""Expert data: frames recorded while the planner drives the training configuration on oracle predictions.
+
+A dataset is a set of frames (ego past/future, every observed agent's past and true
+future, mask), stored as one safetensors file of arrays plus a JSON sidecar, keyed by
+(scenario config, planner, episodes, seed) and reused when present.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+
+from capo.batch import SceneBatch
+from capo.evaluate import road_spec, run_episodes
+from capo.predictors.oracle import OraclePredictor
+from planners.base import RoadSpec
+from scenarios.jaywalk import JaywalkConfig, JaywalkSim
+
+FORMAT_VERSION = 1
+FIELDS = ("ego", "ego_past", "ego_future", "agents_past", "agents_future", "mask")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """How expert data is gathered."""
+
+    episodes: int = 64  # training episodes rolled out
+    seed: int = 0  # seed of the training episodes (disjoint from test seeds by construction)
+    oracle_k: int = 5  # [samples] the expert plans on this many oracle samples
+    frame_stride: int = 2  # [steps] record every n-th step
+    batch_episodes: int = 64  # episodes run in lockstep at once
+
+
+@dataclass
+class FrameDataset:
+    """``F`` frames of ``N`` padded agents. Every tensor leads with ``[F]``."""
+
+    ego: Tensor  # [F, 3]
+    ego_past: Tensor  # [F, P, 2]
+    ego_future: Tensor  # [F, T, 2]
+    agents_past: Tensor  # [F, N, P, 2]
+    agents_future: Tensor  # [F, N, T, 2]
+    mask: Tensor  # [F, N] bool
+    road: RoadSpec
+
+    def __len__(self) -> int:
+        return self.ego.shape[0]
+
+    def batch(self, idx: Tensor | slice) -> SceneBatch:
+        return SceneBatch(ego=self.ego[idx], ego_past=self.ego_past[idx], agents_past=self.agents_past[idx],
+                          mask=self.mask[idx], road=self.road, agents_future=self.agents_future[idx],
+                          ego_future=self.ego_future[idx])
+
+    def split(self, holdout: float, seed: int) -> tuple["FrameDataset", "FrameDataset"]:
+        """Random train / held-out split of the frames."""
+        perm = torch.randperm(len(self), generator=torch.Generator().manual_seed(seed))
+        cut = len(self) - max(1, int(round(holdout * len(self))))
+        return self.subset(perm[:cut]), self.subset(perm[cut:])
+
+    def subset(self, idx: Tensor) -> "FrameDataset":
+        return FrameDataset(**{f: getattr(self, f)[idx] for f in FIELDS}, road=self.road)
+
+    def save(self, path: Path, meta: dict[str, Any]) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_file({f: getattr(self, f).contiguous() for f in FIELDS}, str(path))
+        sidecar = {"format_version": FORMAT_VERSION, "road": asdict(self.road), **meta}
+        path.with_suffix(".json").write_text(json.dumps(sidecar, indent=2, sort_keys=True))
+
+    @classmethod
+    def load(cls, path: Path) -> "FrameDataset":
+        sidecar = json.loads(path.with_suffix(".json").read_text())
+        if sidecar.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{path}: dataset format {sidecar.get('format_version')} != {FORMAT_VERSION}")
+        arrays = load_file(str(path))
+        missing = [f for f in FIELDS if f not in arrays]
+        if missing:
+            raise ValueError(f"{path}: dataset lacks arrays {missing}")
+        return cls(**{f: arrays[f] for f in FIELDS}, road=RoadSpec(**sidecar["road"]))
+
+
+class _FrameRecorder:
+    """Keeps observed agents of every ``stride``-th step; futures are cut from the history at the end."""
+
+    def __init__(self, stride: int) -> None:
+        self.stride = stride
+        self.items: list[tuple[int, Tensor, SceneBatch, Tensor]] = []
+        self.frames: list[dict[str, Tensor]] = []
+
+    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None:
+        if sim.t % self.stride:
+            return
+        # Observed agents first; the rest is padding we drop.
+        order = torch.sort((~batch.mask).to(torch.int8), dim=1, stable=True).indices
+        width = int(batch.mask.sum(dim=1).max()) if batch.n_agents else 0
+        self.items.append((sim.t, idx, batch, order[:, :width]))
+
+    def finish(self, sim: JaywalkSim) -> None:
+        horizon = sim.cfg.future_steps
+        ego_x = torch.stack(sim.ego_history, dim=1)  # [E, P - 1 + steps + 1]
+        lane_y = sim.geo.ego_lane_center
+        offset = sim.cfg.past_steps - 1  # ego_history index of step 0
+        for t, idx, batch, order in self.items:
+            # Only frames whose ego future lies inside its episode.
+            keep = sim.steps_taken[idx] >= t + horizon
+            if not keep.any():
+                continue
+            sel = keep.nonzero().squeeze(1)
+            o = order[sel]
+            b, w = o.shape
+            gather = lambda x: x[sel].gather(1, o.view(b, w, *([1] * (x.dim() - 2))).expand(b, w, *x.shape[2:]))  # noqa: E731
+            fut_x = ego_x[idx[sel], offset + t + 1: offset + t + 1 + horizon]
+            self.frames.append({
+                "ego": batch.ego[sel], "ego_past": batch.ego_past[sel],
+                "ego_future": torch.stack([fut_x, torch.full_like(fut_x, lane_y)], dim=-1),
+                "agents_past": gather(batch.agents_past),
+                "agents_future": gather(sim.realised_futures(t)[idx]),
+                "mask": gather(batch.mask),
+            })
+
+
+def _pad_cat(frames: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    n = max((f["mask"].shape[1] for f in frames), default=0)
+    out: dict[str, list[Tensor]] = {k: [] for k in FIELDS}
+    for f in frames:
+        pad = n - f["mask"].shape[1]
+        for k in FIELDS:
+            x = f[k]
+            if k.startswith("agents") or k == "mask":
+                if pad:
+                    filler = x[:, :1].expand(-1, pad, *x.shape[2:]) if x.shape[1] else torch.zeros(
+                        x.shape[0], pad, *x.shape[2:], dtype=x.dtype)
+                    x = torch.cat([x, torch.zeros_like(filler) if k == "mask" else filler], dim=1)
+            out[k].append(x)
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def collect(cfg: JaywalkConfig, planner: Any, collect_cfg: CollectConfig,
+            on_step: Callable[[int], None] | None = None) -> FrameDataset:
+    """Roll out ``cfg`` with ``planner`` on oracle predictions and record frames."""
+    frames: list[dict[str, Tensor]] = []
+    seeds = [10_000_019 * (collect_cfg.seed + 1) + i for i in range(collect_cfg.episodes)]  # never test seeds
+    oracle = OraclePredictor(cfg, seed=collect_cfg.seed)
+    for start in range(0, len(seeds), collect_cfg.batch_episodes):
+        rec = _FrameRecorder(collect_cfg.frame_stride)
+        run_episodes(cfg, planner, oracle, seeds[start:start + collect_cfg.batch_episodes], collect_cfg.oracle_k,
+                     on_step=on_step, recorder=rec)
+        frames.extend(rec.frames)
+    if not frames:
+        raise ValueError("collection recorded no frame (episodes too short for the prediction horizon?)")
+    arrays = _pad_cat(frames)
+    return FrameDataset(**arrays, road=road_spec(cfg))
+
+
+def dataset_key(cfg: JaywalkConfig, planner_spec: dict[str, Any], collect_cfg: CollectConfig) -> str:
+    """Content key of a dataset: the scenario config, planner spec and collection options."""
+    blob = json.dumps({"scenario": asdict(cfg), "planner": planner_spec, "collect": asdict(collect_cfg),
+                       "format": FORMAT_VERSION}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def load_or_collect(cfg: JaywalkConfig, planner: Any, planner_spec: dict[str, Any], collect_cfg: CollectConfig,
+                    root: Path, on_step: Callable[[int], None] | None = None) -> tuple[FrameDataset, Path]:
+    """The dataset for this key under ``root``, collected first if absent."""
+    key = dataset_key(cfg, planner_spec, collect_cfg)
+    path = Path(root) / f"{planner_spec.get('name', 'planner')}-{key}.safetensors"
+    if path.exists() and path.with_suffix(".json").exists():
+        return FrameDataset.load(path), path
+    data = collect(cfg, planner, collect_cfg, on_step=on_step)
+    tmp = path.with_name(path.stem + ".partial.safetensors")
+    data.save(tmp, {"key": key, "planner": planner_spec, "collect": asdict(collect_cfg), "frames": len(data)})
+    tmp.with_suffix(".json").replace(path.with_suffix(".json"))
+    tmp.replace(path)  # the weights file last: its presence means the sidecar is there too
+    return data, path
