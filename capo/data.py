@@ -142,7 +142,7 @@ def _pad_cat(frames: list[dict[str, Tensor]]) -> dict[str, Tensor]:
 
 
 def collect(cfg: JaywalkConfig, planner: Any, collect_cfg: CollectConfig,
-            on_step: Callable[[int], None] | None = None) -> FrameDataset:
+            on_episode_done: Callable[[int], None] | None = None) -> FrameDataset:
     """Roll out ``cfg`` with ``planner`` on oracle predictions and record frames."""
     frames: list[dict[str, Tensor]] = []
     seeds = [10_000_019 * (collect_cfg.seed + 1) + i for i in range(collect_cfg.episodes)]  # never test seeds
@@ -150,7 +150,7 @@ def collect(cfg: JaywalkConfig, planner: Any, collect_cfg: CollectConfig,
     for start in range(0, len(seeds), collect_cfg.batch_episodes):
         rec = _FrameRecorder(collect_cfg.frame_stride)
         run_episodes(cfg, planner, oracle, seeds[start:start + collect_cfg.batch_episodes], collect_cfg.oracle_k,
-                     on_step=on_step, recorder=rec)
+                     on_episode_done=on_episode_done, recorder=rec)
         frames.extend(rec.frames)
     if not frames:
         raise ValueError("collection recorded no frame (episodes too short for the prediction horizon?)")
@@ -166,13 +166,13 @@ def dataset_key(cfg: JaywalkConfig, planner_spec: dict[str, Any], collect_cfg: C
 
 
 def load_or_collect(cfg: JaywalkConfig, planner: Any, planner_spec: dict[str, Any], collect_cfg: CollectConfig,
-                    root: Path, on_step: Callable[[int], None] | None = None) -> tuple[FrameDataset, Path]:
+                    root: Path, on_episode_done: Callable[[int], None] | None = None) -> tuple[FrameDataset, Path]:
     """The dataset for this key under ``root``, collected first if absent."""
     key = dataset_key(cfg, planner_spec, collect_cfg)
     path = Path(root) / f"{planner_spec.get('name', 'planner')}-{key}.safetensors"
     if path.exists() and path.with_suffix(".json").exists():
         return FrameDataset.load(path), path
-    data = collect(cfg, planner, collect_cfg, on_step=on_step)
+    data = collect(cfg, planner, collect_cfg, on_episode_done=on_episode_done)
     tmp = path.with_name(path.stem + ".partial.safetensors")
     data.save(tmp, {"key": key, "planner": planner_spec, "collect": asdict(collect_cfg), "frames": len(data)})
     tmp.with_suffix(".json").replace(path.with_suffix(".json"))

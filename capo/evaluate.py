@@ -101,7 +101,7 @@ class Recorder(Protocol):
 
 
 def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: Sequence[int], k: int,
-                 on_step: Callable[[int], None] | None = None,
+                 on_episode_done: Callable[[int], None] | None = None,
                  recorder: Recorder | None = None) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
@@ -150,8 +150,10 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
         acc.steps[idx] += 1
         prev_a = sim.a.clone()
         flush(sim.t)
-        if on_step is not None:
-            on_step(len(idx))
+        if on_episode_done is not None:
+            finished = len(idx) - int(sim.active.sum())
+            if finished:
+                on_episode_done(finished)
     for _ in range(horizon):  # let the pedestrians realise the last predictions
         sim.step_world()
     flush(sim.t)

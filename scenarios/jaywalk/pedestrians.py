@@ -40,10 +40,13 @@ class PedestrianType:
     share: float  # [-] relative frequency in the population
 
 
+# Crossing is concentrated in a minority of erratic pedestrians, whose type is hidden but
+# shows in their motion (larger lateral noise, weaker commitment): a rare, partly
+# predictable event, the regime the paper argues likelihood training handles badly.
 DEFAULT_TYPES = (
-    PedestrianType(sigma=0.10, commitment=0.20, stop_chance=0.10, cross_propensity=0.5, share=0.4),  # purposeful
-    PedestrianType(sigma=0.25, commitment=0.08, stop_chance=0.35, cross_propensity=1.0, share=0.4),  # stroller
-    PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=2.5, share=0.2),  # erratic
+    PedestrianType(sigma=0.10, commitment=0.20, stop_chance=0.10, cross_propensity=0.2, share=0.45),  # purposeful
+    PedestrianType(sigma=0.20, commitment=0.10, stop_chance=0.35, cross_propensity=0.6, share=0.40),  # stroller
+    PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=5.0, share=0.15),  # erratic
 )
 
 

@@ -81,9 +81,11 @@ class JaywalkSim:
         self.noise = CounterNoise(torch.as_tensor(list(seeds), dtype=torch.int64), step=-cfg.warmup_steps - 1)
         self.peds = spawn(self.geo, cfg.pedestrians, self.noise)
         self.ped_history: list[Tensor] = []  # [E, M, 2] per step; index warmup_steps-1 is t = 0
+        # Nobody starts crossing during the warm-up, so no episode opens with a pedestrian already in the road.
+        warmup_peds = replace(cfg.pedestrians, cross_rate=0.0)
         for w in range(cfg.warmup_steps):
             self.noise.step = -cfg.warmup_steps + w
-            self.peds = step(self.peds, self.geo, cfg.pedestrians, self.noise)
+            self.peds = step(self.peds, self.geo, warmup_peds, self.noise)
             self.ped_history.append(self.peds.pos)
         self.t = 0
         v0 = self.geo.speed_limit

@@ -1,0 +1,65 @@
+"""Render one closed-loop episode to an animated GIF (road, ego, pedestrians, predictions)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+import numpy as np
+from torch import Tensor
+
+from capo.batch import SceneBatch
+from capo.evaluate import run_episodes
+from capo.predictors.base import Predictor
+from capo.predictors.build import build_predictor, default_k
+from capo.registry import make_planner
+from scenarios.jaywalk import JaywalkSim, jaywalk_config
+
+
+class _Tape(Predictor):
+    """Passes predictions through and keeps them, for drawing."""
+
+    def __init__(self, inner: Predictor) -> None:
+        super().__init__(horizon=inner.horizon)
+        self.inner = inner
+        self.predictions: list[Tensor] = []
+
+    def sample(self, batch: SceneBatch, k: int) -> Tensor:
+        out = self.inner.sample(batch, k)
+        self.predictions.append(out[0].detach().clone())
+        return out
+
+
+class _Frames:
+    def __init__(self) -> None:
+        self.states: list[tuple[float, float, np.ndarray, np.ndarray, int]] = []
+
+    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None:
+        self.states.append((float(sim.x[0]), float(sim.v[0]), sim.peds.pos[0].numpy().copy(),
+                            batch.mask[0].numpy().copy(), sim.t))
+
+    def finish(self, sim: JaywalkSim) -> None:
+        self.final = (float(sim.x[0]), float(sim.v[0]), sim.peds.pos[0].numpy().copy())
+
+
+def render_episode(planner_name: str, predictor_spec: str, seed: int, out: Path, split: str = "test",
+                   k: int | None = None, max_steps: int | None = None) -> Path:
+    """Run test episode ``seed`` (episode seed list of ``capo eval --seed seed``, first one) and write a GIF."""
+    from capo.evaluate import episode_seeds
+    from scenarios.jaywalk.highway import JaywalkRenderer, save_gif
+
+    cfg = jaywalk_config(split)
+    planner = make_planner(planner_name)
+    tape = _Tape(build_predictor(predictor_spec, cfg, seed=seed))
+    frames = _Frames()
+    rows = run_episodes(cfg, planner, tape, episode_seeds(seed, 1), k or default_k(predictor_spec), recorder=frames)
+    renderer = JaywalkRenderer(cfg.geometry)
+    images = []
+    steps = frames.states if max_steps is None else frames.states[:max_steps]
+    for (x, v, peds, mask, t), pred in zip(steps, tape.predictions):
+        text = f"{planner_name} / {Path(predictor_spec).name}   t = {t * cfg.geometry.dt:4.1f} s"
+        images.append(renderer.frame(x, v, peds, pred.numpy(), mask, text=text))
+    x, v, peds = frames.final
+    images.append(renderer.frame(x, v, peds, None, None, text=f"outcome: {rows[0]['outcome']}"))
+    return save_gif(images, out, fps=1.0 / cfg.geometry.dt)
+
+
+__all__ = ["render_episode"]
