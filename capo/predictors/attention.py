@@ -1,0 +1,213 @@
+"""The ego-attention predictor of the attention CAPO (paper Section IV-B, Fig. 3-4)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
+
+from capo.batch import SceneBatch
+from capo.predictors.base import Predictor
+from capo.predictors.r2p2 import N_ROAD_FEATURES, agent_frames, road_features
+from scenarios.jaywalk import JaywalkConfig
+
+
+@dataclass(frozen=True)
+class AttentionConfig:
+    """Options of :class:`AttentionPredictor`."""
+
+    hidden: int = 64  # [-] width of every encoder, decoder and attention embedding
+    heads: int = 4  # [-] attention heads (must divide hidden)
+    modes: int = 3  # [-] mixture components per trajectory
+    position_scale: float = 5.0  # [m] divides agent-centred positions in the inputs
+    velocity_scale: float = 2.0  # [m/s] divides agent velocities in the inputs
+    ego_position_scale: float = 20.0  # [m] divides ego-centred positions in the inputs
+    ego_velocity_scale: float = 20.0  # [m/s] divides ego velocities in the inputs
+    accel_scale: float = 5.0  # [m/s^2] divides the ego's last acceleration
+    agent_step_scale: float = 0.1  # [m] unit of the agent decoder's per-step residual displacement
+    ego_step_scale: float = 1.0  # [m] unit of the ego decoder's per-step residual displacement
+    min_std: float = 0.05  # [m] floor of every per-step standard deviation
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1 or self.heads < 1 or self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be a positive multiple of heads ({self.heads})")
+        if self.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {self.modes}")
+        if not self.min_std > 0:
+            raise ValueError(f"min_std must be > 0 m, got {self.min_std}")
+
+
+@dataclass(frozen=True)
+class AttentionOutput:
+    """One forward pass. Distributions are over positions relative to the origins.
+
+    ``agent_dist``: batch [B, N], event [T, 2]; ``ego_dist``: batch [B], event [T, 2];
+    both ``MixtureSameFamily`` of ``Independent(Normal)`` (one Gaussian per step and mode,
+    one mixture weight per trajectory). Absolute position = sample + origin.
+    """
+
+    agent_dist: MixtureSameFamily
+    ego_dist: MixtureSameFamily
+    alpha: Tensor  # [B, N] head-averaged attention of the ego query on each agent (0 where masked)
+    alpha_ego: Tensor  # [B] the ego's attention on itself; alpha_ego + alpha.sum(-1) = 1
+    agent_origin: Tensor  # [B, N, 2] agents' current positions (m)
+    ego_origin: Tensor  # [B, 2] ego's current front-bumper position (m)
+
+
+class MixtureDecoder(nn.Module):
+    r"""GRU decoder: context [..., C] -> Gaussian mixture over a [T, 2] trajectory.
+
+    Per mode :math:`j`: :math:`\mu_{j,t} = \text{prior}_t + \Delta \sum_{\tau \le t} d_{j,\tau}`,
+    :math:`\sigma_{j,t} = \sigma_{min} + \Delta \sqrt{\sum_{\tau \le t} \text{softplus}(r_{j,\tau})^2}`
+    (uncertainty grows along the horizon), with :math:`\Delta` the step scale (m).
+    """
+
+    def __init__(self, context: int, hidden: int, modes: int, horizon: int, step_scale: float,
+                 min_std: float) -> None:
+        super().__init__()
+        self.modes, self.horizon, self.step_scale, self.min_std = modes, horizon, step_scale, min_std
+        self.init = nn.Linear(context, hidden)
+        self.gru = nn.GRU(context + 1, hidden, batch_first=True)
+        self.out = nn.Linear(hidden, modes * 4)
+        self.logits = nn.Linear(context, modes)
+
+    def forward(self, context: Tensor, prior: Tensor) -> MixtureSameFamily:
+        """context [..., C], prior [..., T, 2] (m) -> mixture with batch [...], event [T, 2]."""
+        lead = context.shape[:-1]
+        ctx = context.reshape(-1, context.shape[-1])  # [M', C]
+        tau = torch.linspace(0.0, 1.0, self.horizon, dtype=ctx.dtype)
+        inputs = torch.cat([ctx[:, None].expand(-1, self.horizon, -1),
+                            tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
+        out, _ = self.gru(inputs, torch.tanh(self.init(ctx))[None])  # [M', T, H]
+        raw = self.out(out).unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
+        loc = prior.reshape(-1, 1, self.horizon, 2) + self.step_scale * raw[..., :2].cumsum(dim=-2)
+        scale = self.min_std + self.step_scale * F.softplus(raw[..., 2:]).square().cumsum(dim=-2).sqrt()
+        comp = Independent(Normal(loc.unflatten(0, lead), scale.unflatten(0, lead)), 2)
+        return MixtureSameFamily(Categorical(logits=self.logits(ctx).unflatten(0, lead)), comp)
+
+
+def rsample_mixture(dist: MixtureSameFamily, k: int) -> Tensor:
+    """K samples, reparameterised within the drawn component: batch [...] -> [..., K, T, 2]."""
+    idx = dist.mixture_distribution.sample((k,))  # [K, ...]
+    idx = idx.movedim(0, -1)  # [..., K]
+    normal = dist.component_distribution.base_dist
+    gather = idx[..., None, None].expand(*idx.shape, *normal.loc.shape[-2:])
+    loc = normal.loc.gather(-3, gather)
+    scale = normal.scale.gather(-3, gather)
+    return loc + scale * torch.randn_like(loc)
+
+
+class AttentionPredictor(Predictor):
+    r"""Ego-attention encoder/decoder with Gaussian-mixture outputs (Leurent & Mercat 2019; Mercat 2020).
+
+    A GRU encodes the ego past (with its speed and last acceleration); a shared GRU
+    encodes every agent's past (agent-centred, with the distances to both curbs). The ego
+    encoding is the query of a multi-head attention whose keys and values are the tokens
+    ``[ego; agents]``, an agent's token adding an embedding of its position and velocity
+    relative to the ego to its encoding. Masked agents are excluded by
+    ``key_padding_mask``; the ego token is always valid. The ego decoder reads the
+    attention output; the agent decoder (shared) reads each agent's own encoding only, so
+    agents attend to nobody. Attention weights (eq. 4) averaged over heads (eq. 5) give
+    ``alpha`` [B, N] and ``alpha_ego`` [B].
+
+    Example:
+        >>> model = AttentionPredictor(JaywalkConfig(), hidden=32)
+        >>> out = model(batch)  # AttentionOutput
+        >>> loss = -(out.alpha.detach() * model.log_prob(batch)).sum() - model.ego_log_prob(batch).sum()
+    """
+
+    name = "attention"
+    has_likelihood = True
+    trainable = True
+
+    def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0, **options: Any) -> None:
+        scenario = scenario or JaywalkConfig()
+        super().__init__(horizon=scenario.future_steps)
+        self.scenario = scenario
+        self.config = c = AttentionConfig(**options)
+        self.seed = seed
+        self.dt = scenario.geometry.dt  # [s]
+        self.y_left = scenario.geometry.y_curb_left  # [m]
+        h = c.hidden
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.ego_encoder = nn.GRU(N_ROAD_FEATURES + 2, h, batch_first=True)
+            self.agent_encoder = nn.GRU(N_ROAD_FEATURES, h, batch_first=True)
+            self.relative = nn.Linear(4, h)  # agent position / velocity relative to the ego
+            self.attention = nn.MultiheadAttention(h, c.heads, batch_first=True)
+            self.ego_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.ego_step_scale, c.min_std)
+            self.agent_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.agent_step_scale, c.min_std)
+
+    def config_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, **asdict(self.config)}
+
+    def forward(self, batch: SceneBatch) -> AttentionOutput:
+        c, dtype = self.config, self.relative.weight.dtype
+        b, n = batch.mask.shape
+        valid = batch.mask
+        # Agents: agent-centred pasts, masked agents zeroed.
+        past_rel, origin_y, origin = agent_frames(batch)
+        past_rel, origin_y = past_rel.to(dtype), origin_y.to(dtype)
+        feats = road_features(past_rel, past_rel[..., 0, :], origin_y, dt=self.dt, y_left=self.y_left,
+                              position_scale=c.position_scale, velocity_scale=c.velocity_scale)
+        _, h_agent = self.agent_encoder(feats.flatten(0, 1))
+        h_agent = h_agent[0].unflatten(0, (b, n))  # [B, N, H]
+        vel = (past_rel[..., -1, :] - past_rel[..., -2, :]) / self.dt if past_rel.shape[2] > 1 else past_rel[..., -1, :]
+        # Ego: ego-centred past plus speed and acceleration.
+        ego_past = batch.ego_past.to(dtype)
+        ego_now = ego_past[:, -1]  # [B, 2]
+        ego_rel = ego_past - ego_now[:, None]
+        ego_feats = road_features(ego_rel, ego_rel[:, 0], ego_now[:, 1], dt=self.dt, y_left=self.y_left,
+                                  position_scale=c.ego_position_scale, velocity_scale=c.ego_velocity_scale)
+        ego_state = batch.ego[:, 1:].to(dtype) / torch.tensor([c.ego_velocity_scale, c.accel_scale], dtype=dtype)
+        ego_feats = torch.cat([ego_feats, ego_state[:, None].expand(-1, ego_feats.shape[1], -1)], dim=-1)
+        _, h_ego = self.ego_encoder(ego_feats)
+        h_ego = h_ego[0]  # [B, H]
+        # Ego attention over [ego; agents].
+        ego_vel = torch.stack([batch.ego[:, 1].to(dtype), torch.zeros_like(ego_now[:, 1])], dim=-1)
+        rel = torch.cat([(origin.to(dtype) - ego_now[:, None]) / c.ego_position_scale,
+                         (vel - ego_vel[:, None]) / c.ego_velocity_scale], dim=-1)  # [B, N, 4]
+        rel = torch.where(valid[..., None], rel, torch.zeros_like(rel))
+        tokens = torch.cat([h_ego[:, None], h_agent + self.relative(rel)], dim=1)  # [B, 1+N, H]
+        padding = torch.cat([torch.zeros_like(valid[:, :1]), ~valid], dim=1)
+        attended, weights = self.attention(h_ego[:, None], tokens, tokens, key_padding_mask=padding,
+                                           need_weights=True, average_attn_weights=False)
+        weights = weights[:, :, 0].mean(dim=1)  # [B, 1+N]
+        # Decoders; priors are constant-velocity extrapolations.
+        steps = torch.arange(1, self.horizon + 1, dtype=dtype) * self.dt  # [T] s
+        agent_dist = self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None])
+        ego_dist = self.ego_decoder(attended[:, 0], ego_vel[:, None] * steps[:, None])
+        return AttentionOutput(agent_dist=agent_dist, ego_dist=ego_dist, alpha=weights[:, 1:],
+                               alpha_ego=weights[:, 0], agent_origin=origin.to(dtype), ego_origin=ego_now)
+
+    def log_prob(self, batch: SceneBatch, output: AttentionOutput | None = None) -> Tensor:
+        """log q(agents_future) -> [B, N] nats; 0 for masked agents."""
+        if batch.agents_future is None:
+            raise ValueError("log_prob needs batch.agents_future")
+        out = self(batch) if output is None else output
+        rel = batch.agents_future.to(out.agent_origin.dtype) - out.agent_origin[:, :, None]
+        valid = batch.mask
+        rel = torch.where(valid[..., None, None], rel, torch.zeros_like(rel))
+        lp = out.agent_dist.log_prob(rel)
+        return torch.where(valid, lp, torch.zeros_like(lp))
+
+    def ego_log_prob(self, batch: SceneBatch, output: AttentionOutput | None = None) -> Tensor:
+        """log q(ego_future) -> [B] nats, the ego future taken relative to its current position."""
+        if batch.ego_future is None:
+            raise ValueError("ego_log_prob needs batch.ego_future")
+        out = self(batch) if output is None else output
+        return out.ego_dist.log_prob(batch.ego_future.to(out.ego_origin.dtype) - out.ego_origin[:, None])
+
+    def sample(self, batch: SceneBatch, k: int) -> Tensor:
+        """-> [B, N, K, T, 2] absolute futures; reparameterised within the drawn mode."""
+        out = self(batch)
+        return rsample_mixture(out.agent_dist, k) + out.agent_origin[:, :, None, None]
+
+    def sample_ego(self, batch: SceneBatch, k: int) -> Tensor:
+        """-> [B, K, T, 2] absolute ego futures."""
+        out = self(batch)
+        return rsample_mixture(out.ego_dist, k) + out.ego_origin[:, None, None]
