@@ -1,0 +1,372 @@
+"""Result store: one SQLite file (stdlib, WAL) holding every grid cell's runs and episodes.
+
+A cell is keyed by :func:`cell_hash` of its fully resolved config. The invariant the
+grid relies on to resume: **a cell has episode rows if and only if its status is
+``done``**, and then it has all of them. :meth:`ResultStore.finish` writes a cell in
+one transaction, :meth:`ResultStore.mark_running` and :meth:`ResultStore.mark_failed`
+drop stale rows in theirs, so a process killed at any moment leaves each cell either
+complete or empty.
+
+Only the driver process writes (workers return rows to it); any number of readers
+(reports, notebooks) may open the file at the same time thanks to WAL.
+
+Schema (version :data:`SCHEMA_VERSION`)::
+
+    meta(key PK, value)
+    runs(cell_hash PK, scenario, planner, objective, seed, config_json,
+         status in {running, done, failed}, started_at, finished_at, wall_s,
+         versions_json, error, attempts)
+    episodes(cell_hash, episode_seed, outcome in {success, collision, timeout}, steps,
+             distance, speed, jerk, ade, fde, control_error, planner_fallbacks,
+             prediction_fallbacks; PK(cell_hash, episode_seed))
+    train_logs(cell_hash, idx, epoch, metrics_json; PK(cell_hash, idx))
+    artifacts(cell_hash, kind, path, sha256; PK(cell_hash, kind))
+
+Timestamps are ISO-8601 UTC strings. NaN floats are stored as NULL and read back as
+``float("nan")``.
+
+Example::
+
+    with ResultStore(tmp / "results.sqlite") as store:
+        store.mark_running(cfg)
+        store.finish(cfg, rows, train_log=[{"epoch": 0, "loss": 1.2}], artifacts={}, wall_s=3.0)
+        assert cell_hash(cfg) in store.done_hashes()
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import sqlite3
+from collections.abc import Collection, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+SCHEMA_VERSION = 1
+DEFAULT_PATH = Path("capo-results") / "results.sqlite"
+STATUSES = ("running", "done", "failed")
+OUTCOMES = ("success", "collision", "timeout")
+VERSIONED_PACKAGES = ("torch", "capo", "casadi", "osqp", "numpy")
+
+# Episode columns after cell_hash, in table order; the type says how to coerce a value.
+EPISODE_COLUMNS: tuple[tuple[str, type], ...] = (
+    ("episode_seed", int), ("outcome", str), ("steps", int), ("distance", float),
+    ("speed", float), ("jerk", float), ("ade", float), ("fde", float),
+    ("control_error", float), ("planner_fallbacks", int), ("prediction_fallbacks", int),
+)
+_EPISODE_TYPES = dict(EPISODE_COLUMNS)
+_FLOAT_COLUMNS = frozenset(name for name, kind in EPISODE_COLUMNS if kind is float)
+_RUN_KEYS = ("scenario", "planner", "objective", "seed")
+
+_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS meta (
+    key TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    cell_hash TEXT PRIMARY KEY,
+    scenario TEXT NOT NULL,
+    planner TEXT NOT NULL,
+    objective TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    config_json TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN {STATUSES!r}),
+    started_at TEXT,
+    finished_at TEXT,
+    wall_s REAL,
+    versions_json TEXT,
+    error TEXT,
+    attempts INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    cell_hash TEXT NOT NULL REFERENCES runs(cell_hash),
+    episode_seed INTEGER NOT NULL,
+    outcome TEXT NOT NULL CHECK (outcome IN {OUTCOMES!r}),
+    steps INTEGER,
+    distance REAL,
+    speed REAL,
+    jerk REAL,
+    ade REAL,
+    fde REAL,
+    control_error REAL,
+    planner_fallbacks INTEGER NOT NULL DEFAULT 0,
+    prediction_fallbacks INTEGER NOT NULL DEFAULT 0,
+    PRIMARY KEY (cell_hash, episode_seed)
+);
+CREATE TABLE IF NOT EXISTS train_logs (
+    cell_hash TEXT NOT NULL REFERENCES runs(cell_hash),
+    idx INTEGER NOT NULL,
+    epoch INTEGER,
+    metrics_json TEXT NOT NULL,
+    PRIMARY KEY (cell_hash, idx)
+);
+CREATE TABLE IF NOT EXISTS artifacts (
+    cell_hash TEXT NOT NULL REFERENCES runs(cell_hash),
+    kind TEXT NOT NULL,
+    path TEXT NOT NULL,
+    sha256 TEXT NOT NULL,
+    PRIMARY KEY (cell_hash, kind)
+);
+CREATE INDEX IF NOT EXISTS runs_by_cell ON runs (planner, objective, seed);
+"""
+
+
+def canonical_json(config: Mapping[str, Any]) -> str:
+    """The config as canonical JSON (sorted keys, no whitespace): the input of :func:`cell_hash`."""
+    return json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def cell_hash(config: Mapping[str, Any]) -> str:
+    """First 16 hex digits of the SHA-256 of the config's canonical JSON."""
+    return hashlib.sha256(canonical_json(config).encode("utf-8")).hexdigest()[:16]
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 hex digest of a file's contents."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def environment_versions() -> dict[str, str | None]:
+    """Python and key package versions (None for a package that is not installed)."""
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@lru_cache(maxsize=1)
+def _versions_json() -> str:
+    # Package versions cannot change under a running process; look them up once.
+    return json.dumps(environment_versions())
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _to_db(name: str, value: Any) -> Any:
+    """One episode value as stored: NaN -> NULL, types coerced so a bad value fails loudly."""
+    kind = _EPISODE_TYPES[name]
+    if value is None:
+        return None
+    if kind is float:
+        x = float(value)
+        return None if math.isnan(x) else x
+    return kind(value)
+
+
+def _from_db(name: str, value: Any) -> Any:
+    if name in _FLOAT_COLUMNS:
+        return float("nan") if value is None else float(value)
+    return value
+
+
+def _as_filter(column: str, value: Any) -> tuple[str, list[Any]]:
+    """SQL condition for ``column`` equal to a value or in a collection of values."""
+    if isinstance(value, Collection) and not isinstance(value, (str, bytes)):
+        values = list(value)
+        if not values:
+            return "0", []
+        return f"{column} IN ({','.join('?' * len(values))})", values
+    return f"{column} = ?", [value]
+
+
+class ResultStore:
+    """SQLite store of grid results; see the module docstring for the schema and invariant.
+
+    Only one process (the grid driver) may write; readers may run concurrently.
+    Usable as a context manager, which closes the connection on exit.
+    """
+
+    def __init__(self, path: str | os.PathLike[str] = DEFAULT_PATH) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # isolation_level=None: we issue BEGIN/COMMIT ourselves so a transaction spans
+        # exactly what we say (the stdlib's implicit transactions do not cover DELETE+INSERT
+        # predictably across Python versions).
+        self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        self._conn.row_factory = sqlite3.Row
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA foreign_keys=ON")
+        self._init_schema()
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    def _init_schema(self) -> None:
+        with self._transaction() as c:
+            for statement in filter(str.strip, _SCHEMA.split(";")):
+                c.execute(statement)
+            row = c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            if row is None:
+                c.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            elif int(row["value"]) != SCHEMA_VERSION:
+                raise RuntimeError(f"{self.path}: schema version {row['value']}, this capo reads {SCHEMA_VERSION}")
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction: everything inside commits together or not at all."""
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield self._conn
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+        self._conn.execute("COMMIT")
+
+    def close(self) -> None:
+        self._conn.close()
+
+    def __enter__(self) -> ResultStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def journal_mode(self) -> str:
+        return str(self._conn.execute("PRAGMA journal_mode").fetchone()[0])
+
+    # -- writes (driver only) ----------------------------------------------------------
+
+    @staticmethod
+    def _run_fields(config: Mapping[str, Any]) -> tuple[str, list[Any]]:
+        missing = [k for k in _RUN_KEYS if k not in config]
+        if missing:
+            raise KeyError(f"cell config lacks {missing}")
+        fields = [str(config["scenario"]), str(config["planner"]), str(config["objective"]), int(config["seed"])]
+        return cell_hash(config), fields
+
+    def _clear_cell(self, c: sqlite3.Connection, h: str) -> None:
+        for table in ("episodes", "train_logs", "artifacts"):
+            c.execute(f"DELETE FROM {table} WHERE cell_hash = ?", (h,))
+
+    def _upsert_run(self, c: sqlite3.Connection, config: Mapping[str, Any], new_attempt: bool,
+                    **values: Any) -> str:
+        """Insert the cell's run row, or set ``values`` on the existing one."""
+        h, fields = self._run_fields(config)
+        values["versions_json"] = _versions_json()
+        cols = ["cell_hash", *_RUN_KEYS, "config_json", "attempts", *values]
+        params = [h, *fields, canonical_json(config), 1, *values.values(), int(new_attempt)]
+        updates = ", ".join(f"{k} = excluded.{k}" for k in values)
+        c.execute(
+            f"INSERT INTO runs ({', '.join(cols)}) VALUES ({', '.join('?' * (len(cols)))}) "
+            f"ON CONFLICT (cell_hash) DO UPDATE SET attempts = runs.attempts + ?, {updates}",
+            params,
+        )
+        return h
+
+    def mark_running(self, config: Mapping[str, Any]) -> str:
+        """Record that the cell started (one more attempt); stale rows of the cell are dropped.
+
+        Returns the cell hash.
+        """
+        with self._transaction() as c:
+            h = self._upsert_run(c, config, True, status="running", started_at=_now(), finished_at=None,
+                                 wall_s=None, error=None)
+            self._clear_cell(c, h)
+        return h
+
+    def finish(self, config: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
+               train_log: Sequence[Mapping[str, Any]] = (),
+               artifacts: Mapping[str, str | os.PathLike[str]] | None = None, wall_s: float | None = None) -> str:
+        """Write a finished cell in one transaction: previous rows replaced, status ``done``.
+
+        ``rows`` are episode dicts (see :data:`EPISODE_COLUMNS`); ``train_log`` one dict
+        per logged epoch (``epoch`` key optional, defaults to the position);
+        ``artifacts`` maps a kind (e.g. ``"checkpoint"``) to a file whose SHA-256 the
+        store computes. Any exception (a bad row, a duplicate episode seed) rolls the
+        whole cell back to its previous state. Returns the cell hash.
+        """
+        # Hash files before taking the write lock: reading a checkpoint may be slow.
+        arts = [(kind, os.fspath(Path(p).resolve()), file_sha256(p)) for kind, p in (artifacts or {}).items()]
+        with self._transaction() as c:
+            h = self._upsert_run(c, config, False, status="done", finished_at=_now(),
+                                 wall_s=None if wall_s is None else float(wall_s), error=None)
+            self._clear_cell(c, h)
+            names = [name for name, _ in EPISODE_COLUMNS]
+            # A generator: rows are converted inside the transaction, so a bad one rolls back.
+            c.executemany(
+                f"INSERT INTO episodes (cell_hash, {', '.join(names)}) VALUES (?{', ?' * len(names)})",
+                ((h, *(_to_db(n, r.get(n, 0 if n.endswith("_fallbacks") else None)) for n in names)) for r in rows),
+            )
+            c.executemany(
+                "INSERT INTO train_logs (cell_hash, idx, epoch, metrics_json) VALUES (?, ?, ?, ?)",
+                ((h, i, int(entry.get("epoch", i)), json.dumps(dict(entry), default=float))
+                 for i, entry in enumerate(train_log)),
+            )
+            c.executemany("INSERT INTO artifacts (cell_hash, kind, path, sha256) VALUES (?, ?, ?, ?)",
+                          ((h, *a) for a in arts))
+        return h
+
+    def mark_failed(self, config: Mapping[str, Any], error: str) -> str:
+        """Record that the cell failed with ``error`` (e.g. a traceback); its rows are dropped."""
+        with self._transaction() as c:
+            h = self._upsert_run(c, config, False, status="failed", finished_at=_now(), error=str(error))
+            self._clear_cell(c, h)
+        return h
+
+    # -- reads -------------------------------------------------------------------------
+
+    def status(self, h: str) -> str | None:
+        """Status of the cell with hash ``h`` (None when unknown)."""
+        row = self._conn.execute("SELECT status FROM runs WHERE cell_hash = ?", (h,)).fetchone()
+        return None if row is None else str(row["status"])
+
+    def done_hashes(self) -> set[str]:
+        """Hashes of the cells that finished (the grid skips these)."""
+        return {r[0] for r in self._conn.execute("SELECT cell_hash FROM runs WHERE status = 'done'")}
+
+    def runs(self, status: str | Collection[str] | None = None) -> list[dict[str, Any]]:
+        """Run rows as dicts; ``config`` and ``versions`` are parsed from their JSON."""
+        where, params = _as_filter("status", status) if status is not None else ("1", [])
+        out = []
+        for r in self._conn.execute(f"SELECT * FROM runs WHERE {where} ORDER BY planner, objective, seed", params):
+            d = dict(r)
+            d["config"] = json.loads(d.pop("config_json"))
+            d["versions"] = json.loads(d.pop("versions_json") or "null")
+            out.append(d)
+        return out
+
+    def episodes(self, *, scenario: Any = None, planner: Any = None, objective: Any = None,
+                 seed: Any = None, cell_hash: Any = None) -> list[dict[str, Any]]:
+        """Episode rows of finished cells joined with their run keys.
+
+        Each filter is a value or a collection of values; None means any. Every row
+        has the episode columns plus ``scenario, planner, objective, seed, cell_hash``.
+        """
+        conds, params = ["r.status = 'done'"], []
+        for column, value in (("r.scenario", scenario), ("r.planner", planner), ("r.objective", objective),
+                              ("r.seed", seed), ("r.cell_hash", cell_hash)):
+            if value is not None:
+                cond, p = _as_filter(column, value)
+                conds.append(cond)
+                params += p
+        names = [name for name, _ in EPISODE_COLUMNS]
+        sql = (f"SELECT r.cell_hash, r.scenario, r.planner, r.objective, r.seed, "
+               f"{', '.join('e.' + n for n in names)} FROM episodes e JOIN runs r USING (cell_hash) "
+               f"WHERE {' AND '.join(conds)} ORDER BY r.scenario, r.planner, r.objective, r.seed, e.episode_seed")
+        return [{k: _from_db(k, v) for k, v in dict(r).items()} for r in self._conn.execute(sql, params)]
+
+    def train_log(self, h: str) -> list[dict[str, Any]]:
+        """The cell's training log entries, in logged order."""
+        rows = self._conn.execute("SELECT metrics_json FROM train_logs WHERE cell_hash = ? ORDER BY idx", (h,))
+        return [json.loads(r[0]) for r in rows]
+
+    def artifacts(self, h: str) -> dict[str, dict[str, str]]:
+        """The cell's artifacts: kind -> {"path", "sha256"}."""
+        rows = self._conn.execute("SELECT kind, path, sha256 FROM artifacts WHERE cell_hash = ?", (h,))
+        return {r["kind"]: {"path": r["path"], "sha256": r["sha256"]} for r in rows}

@@ -1,0 +1,333 @@
+"""Result store (SQLite, atomic cells, kill safety), report tables and paired statistics, plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from capo.report import (build_report, paired_bootstrap_ci, ranks, to_csv, to_json, to_latex, to_markdown,
+                         to_terminal, write_tables)
+from capo.store import ResultStore, cell_hash
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cfg(planner: str = "idm", objective: str = "nll", seed: int = 0, **extra: Any) -> dict[str, Any]:
+    return {"scenario": "jaywalk", "planner": planner, "objective": objective, "seed": seed,
+            "train": {"epochs": 2, "lr": 1e-3}, **extra}
+
+
+def _episode(ep: int, outcome: str = "success", **kw: Any) -> dict[str, Any]:
+    row = {"episode_seed": ep, "outcome": outcome, "steps": 100 + ep, "distance": 200.0, "speed": 10.0 + ep / 10,
+           "jerk": 8.0, "ade": 2.0, "fde": 3.0, "control_error": 0.6, "planner_fallbacks": 0,
+           "prediction_fallbacks": 0}
+    row.update(kw)
+    return row
+
+
+# -- store ---------------------------------------------------------------------------------
+
+
+def test_cell_hash_is_canonical() -> None:
+    a = _cfg(extra={"b": 1, "a": [1, 2]})
+    b = dict(reversed(list(a.items())))
+    assert cell_hash(a) == cell_hash(b)
+    assert len(cell_hash(a)) == 16 and int(cell_hash(a), 16) >= 0
+    assert cell_hash(a) != cell_hash(_cfg(seed=1))
+
+
+def test_round_trip_with_nan(tmp_path: Path) -> None:
+    ckpt = tmp_path / "model.safetensors"
+    ckpt.write_bytes(b"weights")
+    rows = [_episode(0), _episode(1, "collision", ade=float("nan"), fde=float("nan")), _episode(2, "timeout")]
+    cfg = _cfg()
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        store.mark_running(cfg)
+        h = store.finish(cfg, rows, train_log=[{"epoch": 0, "loss": 2.0}, {"epoch": 1, "loss": 1.5}],
+                         artifacts={"checkpoint": ckpt}, wall_s=1.25)
+        got = store.episodes(planner="idm")
+        assert [r["episode_seed"] for r in got] == [0, 1, 2]
+        for want, have in zip(rows, got):
+            assert have["cell_hash"] == h and have["planner"] == "idm" and have["objective"] == "nll"
+            assert have["seed"] == 0 and have["scenario"] == "jaywalk"
+            for k, v in want.items():
+                if isinstance(v, float) and math.isnan(v):
+                    assert isinstance(have[k], float) and math.isnan(have[k])
+                else:
+                    assert have[k] == v, k
+        assert store.train_log(h) == [{"epoch": 0, "loss": 2.0}, {"epoch": 1, "loss": 1.5}]
+        art = store.artifacts(h)["checkpoint"]
+        assert art["sha256"] == __import__("hashlib").sha256(b"weights").hexdigest()
+        (run,) = store.runs()
+        assert run["status"] == "done" and run["attempts"] == 1 and run["wall_s"] == 1.25
+        assert run["config"] == cfg and {"python", "torch", "numpy", "capo"} <= set(run["versions"])
+        assert store.episodes(objective=["cf_max"]) == [] and len(store.episodes(objective=["nll", "x"])) == 3
+    # NaN is stored as NULL, not as a float NaN.
+    con = sqlite3.connect(tmp_path / "r.sqlite")
+    assert con.execute("SELECT count(*) FROM episodes WHERE ade IS NULL").fetchone()[0] == 1
+
+
+def test_finish_is_atomic(tmp_path: Path) -> None:
+    cfg = _cfg()
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        h = store.finish(cfg, [_episode(i) for i in range(5)], train_log=[{"loss": 1.0}], wall_s=1.0)
+        bad = [_episode(0), _episode(1, outcome="exploded")]  # fails after the delete and one insert
+        with pytest.raises(sqlite3.IntegrityError):
+            store.finish(cfg, bad, train_log=[{"loss": 9.0}], wall_s=2.0)
+        assert store.status(h) == "done"
+        assert [r["episode_seed"] for r in store.episodes()] == list(range(5))
+        assert store.train_log(h) == [{"loss": 1.0}] and store.runs()[0]["wall_s"] == 1.0
+        # A fresh cell whose finish fails stays without rows.
+        other = _cfg(objective="cf_max")
+        h2 = store.mark_running(other)
+        with pytest.raises(ValueError):
+            store.finish(other, [_episode(0), _episode(1, steps=float("nan"))])
+        assert store.status(h2) == "running" and store.episodes(cell_hash=h2) == []
+
+
+def test_rerun_does_not_duplicate(tmp_path: Path) -> None:
+    cfg = _cfg()
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        for n in (5, 3):
+            store.mark_running(cfg)
+            h = store.finish(cfg, [_episode(i) for i in range(n)], train_log=[{"epoch": 0}])
+        assert len(store.episodes()) == 3 and len(store.train_log(h)) == 1
+        assert store.runs()[0]["attempts"] == 2
+
+
+def test_status_done_hashes_and_failures(tmp_path: Path) -> None:
+    a, b, c = _cfg(), _cfg(objective="cf_max"), _cfg(objective="cf_mean")
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        ha = store.finish(a, [_episode(0)])
+        hb = store.mark_running(b)
+        hc = store.mark_running(c)
+        store.mark_failed(c, "Traceback: boom")
+        assert store.done_hashes() == {ha}
+        assert (store.status(ha), store.status(hb), store.status(hc)) == ("done", "running", "failed")
+        assert store.status("0" * 16) is None
+        assert store.runs(status="failed")[0]["error"] == "Traceback: boom"
+        # Restarting a done cell drops its rows: rows exist only for done cells.
+        store.mark_running(a)
+        assert store.status(ha) == "running" and store.episodes() == [] and store.done_hashes() == set()
+
+
+def test_wal_mode_and_default_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    with ResultStore() as store:
+        assert store.journal_mode == "wal"
+    path = tmp_path / "capo-results" / "results.sqlite"
+    assert path.exists()
+    assert sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+_WRITER = textwrap.dedent("""
+    import sys
+    from pathlib import Path
+    from capo.store import ResultStore
+    db, art = sys.argv[1], Path(sys.argv[2])
+    art.write_bytes(b"x" * 4096)
+    store = ResultStore(db)
+    i = 0
+    while True:
+        n = 150 + (i * 37) % 100
+        cfg = {"scenario": "s", "planner": "idm", "objective": f"o{i % 6}", "seed": 0, "n_rows": n}
+        store.mark_running(cfg)
+        rows = [{"episode_seed": e, "outcome": "success", "steps": 1, "distance": 1.0, "speed": 1.0,
+                 "jerk": 0.0, "ade": float("nan"), "fde": 1.0, "control_error": 0.1} for e in range(n)]
+        store.finish(cfg, rows, train_log=[{"epoch": k} for k in range(3)], artifacts={"ckpt": art}, wall_s=0.1)
+        if i == 0:
+            print("ready", flush=True)
+        i += 1
+""")
+
+
+def test_kill_at_any_moment_leaves_whole_cells(tmp_path: Path) -> None:
+    rng = random.Random(1234)
+    db = tmp_path / "kill.sqlite"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    for _ in range(4):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(db), str(tmp_path / "art.bin")],
+                                stdout=subprocess.PIPE, env=env)
+        assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+        time.sleep(rng.uniform(0.0, 0.15))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        with ResultStore(db) as store:
+            assert store._conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            runs = store.runs()
+            assert runs
+            for run in runs:
+                h = run["cell_hash"]
+                n = len(store.episodes(cell_hash=h))
+                if run["status"] == "done":
+                    assert n == run["config"]["n_rows"]
+                    assert len(store.train_log(h)) == 3 and set(store.artifacts(h)) == {"ckpt"}
+                else:
+                    assert n == 0 and store.train_log(h) == [] and store.artifacts(h) == {}
+            orphans = store._conn.execute(
+                "SELECT count(*) FROM episodes WHERE cell_hash NOT IN (SELECT cell_hash FROM runs)").fetchone()[0]
+            assert orphans == 0
+
+
+# -- report --------------------------------------------------------------------------------
+
+
+def _row(planner: str, objective: str, seed: int, ep: int, outcome: str, **kw: Any) -> dict[str, Any]:
+    return {"planner": planner, "objective": objective, "seed": seed, "scenario": "jaywalk",
+            **_episode(ep, outcome, **kw)}
+
+
+def _paired_rows() -> list[dict[str, Any]]:
+    """100 paired episodes (2 seeds x 50, episode seeds repeat across seeds).
+
+    cf_max collides on 0-9, nll on 5-24: collisions 10 vs 20, b=5 (0-4), c=15 (10-24).
+    nll times out on 90-94: success b=20 (10-24, 90-94), c=5 (0-4).
+    """
+    rows = []
+    for i in range(100):
+        seed, ep = divmod(i, 50)
+        rows.append(_row("idm", "cf_max", seed, ep, "collision" if i < 10 else "success"))
+        nll = "collision" if 5 <= i < 25 else ("timeout" if 90 <= i < 95 else "success")
+        rows.append(_row("idm", "nll", seed, ep, nll))
+    random.Random(0).shuffle(rows)
+    return rows
+
+
+def test_paired_statistics_known_answer() -> None:
+    report = build_report(_paired_rows())
+    (pc,) = report.paired["idm"]
+    assert (pc.objective, pc.reference, pc.n_pairs) == ("cf_max", "nll", 100)
+    col, suc = pc.collision, pc.success
+    assert (col.b, col.c) == (5, 15) and (suc.b, suc.c) == (20, 5)
+    assert col.p_value == pytest.approx(binomtest(5, 20, 0.5, alternative="two-sided").pvalue, rel=1e-12)
+    assert suc.p_value == pytest.approx(binomtest(20, 25, 0.5, alternative="two-sided").pvalue, rel=1e-12)
+    assert col.diff == pytest.approx(-0.10) and suc.diff == pytest.approx(0.15)
+    assert col.ci_low < -0.10 < col.ci_high and suc.ci_low < 0.15 < suc.ci_high
+    assert -1 <= col.ci_low and col.ci_high <= 1
+    again = build_report(_paired_rows())
+    assert again.paired == report.paired  # fixed bootstrap seed: reproducible
+
+
+def test_bootstrap_ci_reproducible_and_covering() -> None:
+    x = np.r_[np.ones(30), np.zeros(70)]
+    y = np.r_[np.ones(20), np.zeros(80)]
+    a = paired_bootstrap_ci(x, y, 2000, 0.95, seed=7)
+    assert a == paired_bootstrap_ci(x, y, 2000, 0.95, seed=7)
+    assert a[0] < 0.10 < a[1]
+
+
+def test_missing_reference_and_nan_ade() -> None:
+    rows = [_row("stopper", "cf_max", 0, e, "success", ade=float("nan")) for e in range(5)]
+    report = build_report(rows)
+    assert report.paired["stopper"] == ()
+    assert any("no nll cell" in n for n in report.notes)
+    md = to_markdown(report)
+    assert "n/a" in md and "no nll cell" in md
+
+
+def _ranked_rows() -> list[dict[str, Any]]:
+    """idm: success out of 20 per objective; the oracle is best everywhere but must not be ranked."""
+    succ = {"nll": 16, "grad_pred": 18, "cf_max": 19, "attention_weight": 19, "oracle": 20,
+            "constant_velocity": 10, "third_party": 12}
+    ade = {"nll": 2.0, "grad_pred": 1.9, "cf_max": 2.2, "attention_weight": 2.5, "oracle": 1.5,
+           "constant_velocity": float("nan"), "third_party": 2.1}
+    return [_row("idm", obj, 5, e, "success" if e < k else "collision", ade=ade[obj])
+            for obj, k in succ.items() for e in range(20)]
+
+
+def _md_line(md: str, label: str) -> list[str]:
+    line = next(ln for ln in md.splitlines() if ln.startswith(f"| {label} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_markdown_ranking_and_order() -> None:
+    report = build_report(_ranked_rows())
+    md = to_markdown(report)
+    # columns: label, success, collisions, speed, jerk, ade, control error
+    assert _md_line(md, "R2P2 Weight_pik")[1].startswith("**95.0%**")
+    assert _md_line(md, "Attention Weight_alpha")[1].startswith("**95.0%**")  # tie shares bold
+    assert _md_line(md, "R2P2 Weight_grad-yhat")[1].startswith("<u>90.0%</u>")
+    assert _md_line(md, "R2P2 Weight_pik")[2].startswith("**1**")
+    oracle = _md_line(md, "Oracle distribution")
+    assert "**" not in oracle[1] and "**" not in oracle[5] and "<u>" not in "".join(oracle)
+    assert _md_line(md, "R2P2 Weight_grad-yhat")[5].startswith("**1.90**")  # ADE best without the oracle
+    assert _md_line(md, "R2P2 Gain_y")[5].startswith("<u>2.00</u>")
+    assert _md_line(md, "Constant velocity")[5] == "n/a"
+    assert set(ranks(report, "idm")["oracle"].values()) == {0}
+    labels = [r.info.label for r in report.rows["idm"]]
+    assert labels == ["R2P2 Gain_y", "R2P2 Weight_grad-yhat", "Oracle distribution", "Constant velocity",
+                      "R2P2 Weight_pik", "Attention Weight_alpha", "third_party"]
+
+
+def test_latex_structure() -> None:
+    tex = to_latex(build_report(_ranked_rows()))
+    unescaped = tex.replace(r"\{", "").replace(r"\}", "")
+    assert unescaped.count("{") == unescaped.count("}")
+    depth = 0
+    for ch in unescaped:
+        depth += {"{": 1, "}": -1}.get(ch, 0)
+        assert depth >= 0
+    assert tex.count(r"\begin{tabular}") == tex.count(r"\end{tabular}") == 4  # table, 2 matrices, paired
+    assert r"\textbf{95.0\%}" in tex and r"\underline{90.0\%}" in tex and r"\scriptsize{$\pm" in tex
+    assert r"third\_party" in tex and "third_party" not in tex.replace(r"third\_party", "")
+    assert tex.count("$") % 2 == 0
+
+
+def test_csv_json_terminal_and_files(tmp_path: Path) -> None:
+    report = build_report(_ranked_rows() + _paired_rows())
+    rows = list(csv.DictReader(io.StringIO(to_csv(report))))
+    assert len(rows) == 7  # cf_max and nll also come from the paired rows: pooled, not repeated
+    by_obj = {r["objective"]: r for r in rows}
+    assert float(by_obj["cf_max"]["episodes"]) == 120
+    assert math.isnan(float(by_obj["constant_velocity"]["ade"]))
+    assert int(by_obj["cf_max"]["collision_b"]) >= 0 and math.isnan(float(by_obj["nll"]["n_pairs"]))
+    data = json.loads(json.dumps(to_json(report), allow_nan=False))
+    assert data["tables"]["idm"]["constant_velocity"]["ade"] is None
+    assert data["matrix"]["collisions"]["cf_max"]["idm"] == report.row("idm", "cf_max").summary["collisions"]
+    assert set(data["paired"]["idm"]) == {o for o in report.objectives if o != "nll"}
+    paths = write_tables(report, tmp_path / "tables")
+    assert sorted(p.name for p in paths) == ["table.csv", "table.json", "table.md", "table.tex"]
+    assert all(p.stat().st_size > 0 for p in paths)
+    from rich.console import Console
+    console = Console(file=io.StringIO(), width=200)
+    console.print(to_terminal(report))
+    assert "R2P2 Weight_pik" in console.file.getvalue()
+
+
+def test_report_from_store(tmp_path: Path) -> None:
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        by_cell: dict[tuple[str, int], list[dict[str, Any]]] = {}
+        for r in _paired_rows():
+            by_cell.setdefault((r["objective"], r["seed"]), []).append(r)
+        for (obj, seed), rows in by_cell.items():
+            store.finish(_cfg(objective=obj, seed=seed), rows)
+        from_store = build_report(store)
+    assert from_store.paired == build_report(_paired_rows()).paired
+
+
+def test_plots_written(tmp_path: Path) -> None:
+    from capo.plots import write_plots, wilson_interval
+
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and 0 < hi < 0.2
+    paths = write_plots(build_report(_ranked_rows() + _paired_rows()), tmp_path / "plots")
+    assert len(paths) == 2
+    for p in paths:
+        assert p.suffix == ".png" and p.stat().st_size > 1000
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
