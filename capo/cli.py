@@ -7,7 +7,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 from capo.registry import PLANNERS, UnknownNameError
 
@@ -117,6 +117,72 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from capo.grid import load_grid_config, cell_configs, _train_cell, collect_task
+    from capo.registry import planner_from_spec
+    from capo.store import cell_hash
+
+    cfg = load_grid_config(args.preset, [f"planners=[\"{args.planner}\"]", f"objectives=[\"{args.objective}\"]",
+                                         f"seeds=[{args.seed}]", "baselines=[]", *args.set])
+    cell = cell_configs(cfg)[0]
+    out = Path(args.out)
+    collect_task(cell, str(out))
+    model, log, artifacts = _train_cell(cell, out, planner_from_spec(cell["planner_spec"]), cell_hash(cell))
+    for entry in log:
+        print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
+    print(f"checkpoint: {artifacts['checkpoint']}")
+    return 0
+
+
+def cmd_grid(args: argparse.Namespace) -> int:
+    from capo.grid import load_grid_config, report_grid, run_grid
+    from capo.plots import write_plots
+    from capo.report import to_terminal, write_tables
+
+    cfg = load_grid_config(args.preset, args.set)
+    out = Path(args.out)
+    summary = run_grid(cfg, out, executor=args.executor, workers=args.workers, address=args.address,
+                       progress=not args.quiet, max_cells=args.max_cells)
+    report = report_grid(out, summary.hashes)
+    write_tables(report, out)
+    plots = write_plots(report, out) if report.planners else []
+    from rich.console import Console
+
+    Console().print(to_terminal(report))
+    print(f"{summary.cells} cells: {summary.skipped} already done, {summary.ran} run, {len(summary.failed)} failed "
+          f"in {summary.wall_s:.0f} s; tables and {len(plots)} plots in {out}/")
+    for line in summary.failed:
+        print(f"  failed: {line}")
+    return 1 if summary.failed else 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    from capo import report as rp
+    from capo.grid import report_grid
+
+    _require_store(Path(args.dir))
+    report = report_grid(Path(args.dir))
+    render = {"md": rp.to_markdown, "latex": rp.to_latex, "csv": rp.to_csv,
+              "json": lambda r: json.dumps(rp.to_json(r), indent=2)}[args.format]
+    print(render(report))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from capo.grid import report_grid
+    from capo.plots import write_plots
+
+    _require_store(Path(args.dir))
+    for path in write_plots(report_grid(Path(args.dir)), Path(args.dir)):
+        print(f"wrote {path}")
+    return 0
+
+
+def _require_store(directory: Path) -> None:
+    if not (directory / "results.sqlite").exists():
+        raise FileNotFoundError(f"{directory} holds no results.sqlite (run `capo grid --out {directory}` first)")
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", choices=["train", "test"], help="scenario configuration")
 
@@ -155,12 +221,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="capo-results")
     p.set_defaults(func=cmd_collect)
 
-    for extra in _EXTRA_COMMANDS:
-        extra(sub)
+    p = sub.add_parser("train", help="train a predictor against a planner with an objective")
+    p.add_argument("--planner", required=True)
+    p.add_argument("--objective", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="quick", help="preset whose collect/train options are used")
+    p.add_argument("--out", default="capo-results")
+    p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. train.epochs=5")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("grid", help="run a planner x objective x seed grid and print the tables")
+    p.add_argument("--preset", default="quick", help="smoke | quick | paper | path/to/grid.toml")
+    p.add_argument("--out", default="capo-results", help="results directory (SQLite store, tables, plots)")
+    p.add_argument("--executor", default="local", choices=["local", "ray"])
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--address", default=None, help="address of an existing Ray cluster")
+    p.add_argument("--max-cells", type=int, default=None, help="stop after this many new cells")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. eval.episodes=50")
+    p.set_defaults(func=cmd_grid)
+
+    p = sub.add_parser("table", help="print the tables of a results directory")
+    p.add_argument("dir")
+    p.add_argument("--format", default="md", choices=["md", "latex", "csv", "json"])
+    p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("plot", help="write PNG figures of a results directory")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_plot)
     return parser
-
-
-_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -168,7 +257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UnknownNameError, ValueError, FileNotFoundError, TypeError) as exc:
+    except (UnknownNameError, ValueError, FileNotFoundError, TypeError, ImportError) as exc:
         print(f"capo {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
