@@ -18,7 +18,7 @@ oracle); only the noise source differs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -44,9 +44,9 @@ class PedestrianType:
 # shows in their motion (larger lateral noise, weaker commitment): a rare, partly
 # predictable event, the regime the paper argues likelihood training handles badly.
 DEFAULT_TYPES = (
-    PedestrianType(sigma=0.10, commitment=0.20, stop_chance=0.10, cross_propensity=0.2, share=0.45),  # purposeful
-    PedestrianType(sigma=0.20, commitment=0.10, stop_chance=0.35, cross_propensity=0.6, share=0.40),  # stroller
-    PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=5.0, share=0.15),  # erratic
+    PedestrianType(sigma=0.10, commitment=0.20, stop_chance=0.10, cross_propensity=0.05, share=0.45),  # purposeful
+    PedestrianType(sigma=0.20, commitment=0.10, stop_chance=0.35, cross_propensity=0.2, share=0.45),  # stroller
+    PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=6.0, share=0.10),  # erratic
 )
 
 
@@ -66,9 +66,9 @@ class PedestrianConfig:
     pause_min: float = 2.0  # [s]
     pause_max: float = 6.0  # [s]
     pause_cooldown: float = 4.0  # [s] no new pause this long after one ends
-    cross_rate: float = 0.002  # [1/s] base crossing hazard on the sidewalk
+    cross_rate: float = 0.003  # [1/s] base crossing hazard on the sidewalk
     cross_heading_gain: float = 4.0  # [-] hazard x (1 + gain * cos(angle to road)+)
-    cross_curb_gain: float = 10.0  # [-] hazard x (1 + gain * exp(-curb distance / scale))
+    cross_curb_gain: float = 3.0  # [-] hazard x (1 + gain * exp(-curb distance / scale))
     curb_scale: float = 0.5  # [m]
     cross_speed: float = 2.0  # [m/s]
     types: tuple[PedestrianType, ...] = DEFAULT_TYPES
@@ -258,10 +258,5 @@ def sample_futures(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianCon
     return out.reshape(e, k, m, horizon, 2).transpose(1, 2)
 
 
-def test_time(cfg: PedestrianConfig, cross_multiplier: float) -> PedestrianConfig:
-    """The test configuration: the same pedestrians, crossing more often."""
-    return replace(cfg, cross_rate=cfg.cross_rate * cross_multiplier)
-
-
 __all__ = ["PedestrianConfig", "PedestrianState", "PedestrianType", "spawn", "step", "sample_futures",
-           "test_time", "WALK", "PAUSE", "CROSS"]
+           "WALK", "PAUSE", "CROSS"]

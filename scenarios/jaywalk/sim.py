@@ -40,7 +40,7 @@ class JaywalkConfig:
     observe_ahead: float = 80.0  # [m] ... and this far ahead
     accel_min: float = -9.0  # [m/s^2] the vehicle's physical braking limit
     accel_max: float = 4.0  # [m/s^2] the vehicle's physical acceleration limit
-    test_cross_multiplier: float = 4.0  # [-] crossing hazard at test time relative to train
+    test_cross_multiplier: float = 3.0  # [-] crossing hazard at test time relative to train
     pedestrian_clearance: float = 0.8  # [m] pedestrians do not step within this of the ego's footprint
 
     @property
