@@ -1,4 +1,4 @@
-"""MPC planner: first control against an independent scipy solve, fallbacks, pickling, batching, warm start."""
+"""MPC planner: first control against an independent QP solve (numpy/scipy.linalg), fallbacks, pickling, batching."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from scipy.optimize import minimize
+from scipy.linalg import lu_factor, lu_solve
 
 from planners.base import NO_CONFLICT, PlannerInput, RoadSpec, conflict_gaps
 from planners.mpc import MPCConfig, MPCPlanner
@@ -52,8 +52,51 @@ def random_scene(rng: np.random.Generator, t: int = 30) -> PlannerInput:
 
 
 # ----------------------------------------------------------------------------------------------
-# Independent reference: condensed closed-form states, dense QP, scipy SLSQP.
+# Independent reference: closed-form (condensed) states, dense QP, own primal-dual interior point.
 # ----------------------------------------------------------------------------------------------
+
+
+def interior_point(q: np.ndarray, c: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``min 0.5 z'Qz + c'z  s.t.  G z + h >= 0`` (Q positive definite): Mehrotra predictor-corrector.
+
+    Degenerate stops make ``z`` move like ``sqrt(mu)`` near the end, so it runs ``mu`` down to 1e-14
+    (on unit-size multipliers) and returns the last iterate that was still feasible to 1e-8.
+    """
+    n, m = c.size, h.size
+    cost = 1.0 / (1.0 + np.abs(c).max())  # unit-size multipliers
+    q, c = q * cost, c * cost
+    z, w, lam = np.zeros(n), np.ones(m), np.ones(m)
+    best, best_mu = None, np.inf
+    for _ in range(150):
+        r_d = q @ z + c - g.T @ lam
+        r_p = g @ z + h - w
+        mu = w @ lam / m
+        if max(np.abs(r_d).max(), np.abs(r_p).max()) < 1e-8 and mu < best_mu:
+            best, best_mu = z.copy(), mu
+        if best_mu < 1e-14:
+            break
+        lu = lu_factor(q + g.T @ (g * (lam / w)[:, None]))
+
+        def direction(target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            # Newton step of (r_d, r_p, W lam) with  Lambda dw + W dlam = target
+            dz = lu_solve(lu, -r_d + g.T @ ((lam / w) * (-r_p) + target / w))
+            dw = g @ dz + r_p
+            return dz, dw, (target - lam * dw) / w
+
+        def step(dw: np.ndarray, dl: np.ndarray) -> float:
+            ratios = np.r_[-w[dw < 0] / dw[dw < 0], -lam[dl < 0] / dl[dl < 0], 1.0]
+            return min(1.0, 0.99 * ratios.min())
+
+        dz, dw, dl = direction(-w * lam)
+        alpha = step(dw, dl)
+        sigma = ((w + alpha * dw) @ (lam + alpha * dl) / m / mu) ** 3
+        dz, dw, dl = direction(-w * lam - dw * dl + sigma * mu)
+        alpha = step(dw, dl)
+        if alpha < 1e-12:  # stalled at machine precision
+            break
+        z, w, lam = z + alpha * dz, w + alpha * dw, lam + alpha * dl
+    assert best is not None and best_mu < 1e-12, f"interior point stopped at mu = {best_mu:.1e}"
+    return best
 
 
 def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
@@ -64,80 +107,53 @@ def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
     gaps = conflict_gaps(inp, c.lateral_margin)[0].reshape(-1, h + 1).numpy()
     dmin = np.minimum.accumulate(gaps.min(axis=0))[1:] if gaps.size else np.full(h, NO_CONFLICT)
     k = np.arange(1, h + 1)
-    j = np.arange(h)
-    lower = (j[None, :] < k[:, None]).astype(float)
+    lower = (np.arange(h)[None, :] < k[:, None]).astype(float)
     mv = dt * lower  # v_k = v0 + (mv a)_k
-    ms = dt**2 * (k[:, None] - j[None, :] - 0.5) * lower  # s_k = k dt v0 + (ms a)_k
-    t_stop = vl / (2.0 * c.terminal_decel)
-    nz = 2 * h + 2  # a, sigma_1..H, sigma_T, sigma_j
-    ia, isg, it, ij = slice(0, h), slice(h, 2 * h), 2 * h, 2 * h + 1
-    diff = np.eye(h) - np.eye(h, k=-1)  # (diff a)_k = a_k - a_{k-1}, a_{-1} handled by e0
-    e0 = np.zeros(h)
-    e0[0] = 1.0
+    ms = dt**2 * (k[:, None] - np.arange(h)[None, :] - 0.5) * lower  # s_k = k dt v0 + (ms a)_k
+    jm = (np.eye(h) - np.eye(h, k=-1)) / dt  # jerk = jm a - a_prev e_0 / dt
+    e0 = np.eye(h)[0]
+    nz, ns = 2 * h + 2, h + 2  # z = (a, sigma_1..H, sigma_T, sigma_j)
+    q = np.zeros((nz, nz))
+    lin = np.zeros(nz)
+    q[:h, :h] = 2 * c.w_speed * mv.T @ mv + 2 * c.w_accel * np.eye(h) + 2 * c.w_jerk * jm.T @ jm
+    lin[:h] = 2 * c.w_speed * mv.T @ np.full(h, v0 - vl) - 2 * c.w_jerk * jm.T @ (a_prev * e0 / dt)
+    q[h:, h:] = 2 * c.w_slack_quad * np.eye(ns)
+    lin[h:] = c.w_slack
 
-    def parts(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        a = z[ia]
-        return a, v0 + mv @ a, k * dt * v0 + ms @ a, z[h:]
+    rows: list[np.ndarray] = []
+    offs: list[np.ndarray] = []
 
-    def cost(z: np.ndarray) -> tuple[float, np.ndarray]:
-        a, v, _, sl = parts(z)
-        jerk = (diff @ a - a_prev * e0) / dt
-        f = c.w_speed * np.sum((v - vl) ** 2) + c.w_accel * a @ a + c.w_jerk * jerk @ jerk
-        f += c.w_slack * sl.sum() + c.w_slack_quad * sl @ sl
-        g = np.zeros(nz)
-        g[ia] = 2 * c.w_speed * mv.T @ (v - vl) + 2 * c.w_accel * a + 2 * c.w_jerk * diff.T @ jerk / dt
-        g[h:] = c.w_slack + 2 * c.w_slack_quad * sl
-        return f / 1e3, g / 1e3
+    def geq(a_coef: np.ndarray, s_coef: np.ndarray, off: np.ndarray | float) -> None:
+        """a_coef a + s_coef sigma + off >= 0, row-wise."""
+        a_coef = np.atleast_2d(a_coef)
+        rows.append(np.hstack([a_coef, np.broadcast_to(s_coef, (a_coef.shape[0], ns))]))
+        offs.append(np.broadcast_to(off, (a_coef.shape[0],)).astype(float))
 
-    # inequality rows G z + g0 >= 0
-    rows, offs = [], []
-
-    def add(coef: np.ndarray, off: np.ndarray) -> None:
-        rows.append(np.atleast_2d(coef))
-        offs.append(np.atleast_1d(off))
-
-    za = np.zeros((h, nz))
-    za[:, ia] = np.eye(h)
-    add(za, -c.a_min * np.ones(h))  # a >= a_min
-    add(-za, c.a_max * np.ones(h))  # a <= a_max
-    dz = np.zeros((h, nz))
-    dz[:, ia] = diff
+    eye, none = np.eye(h), np.zeros(ns)
+    only = lambda i: np.eye(ns)[i]  # noqa: E731
     jdt = c.j_max * dt
-    first = np.zeros((1, nz))
-    first[0, ij] = 1.0
-    add(dz[:1] + first, jdt - a_prev)  # a_0 - a_prev >= -jdt - sigma_j
-    add(-dz[:1] + first, jdt + a_prev)  # a_0 - a_prev <= jdt + sigma_j
-    add(dz[1:], jdt * np.ones(h - 1))
-    add(-dz[1:], jdt * np.ones(h - 1))
-    vz = np.zeros((h, nz))
-    vz[:, ia] = mv
-    add(vz, v0 * np.ones(h))  # v >= 0
-    add(-vz, (max(vl + c.speed_tolerance, v0) - v0) * np.ones(h))
-    live = dmin < NO_CONFLICT
-    sz = np.zeros((h, nz))
-    sz[:, ia] = -ms
-    sz[:, isg] = np.eye(h)
-    add(sz[live], (dmin - c.min_gap - k * dt * v0)[live])  # s_t - sigma_t <= D'_t - min_gap
-    if live[-1]:
-        tz = np.zeros((1, nz))
-        tz[0, ia] = -(ms[-1] + t_stop * mv[-1])
-        tz[0, it] = 1.0
-        add(tz, dmin[-1] - c.min_gap - h * dt * v0 - t_stop * v0)
-    sl = np.zeros((h + 2, nz))
-    sl[:, h:] = np.eye(h + 2)
-    add(sl, np.zeros(h + 2))
+    geq(eye, none, -c.a_min)  # a >= a_min
+    geq(-eye, none, c.a_max)  # a <= a_max
+    geq(e0, only(h + 1), jdt - a_prev)  # a_0 - a_prev >= -jdt - sigma_j
+    geq(-e0, only(h + 1), jdt + a_prev)  # a_0 - a_prev <= jdt + sigma_j
+    diff = jm[1:] * dt
+    geq(diff, none, jdt)  # interior jerk, both sides
+    geq(-diff, none, jdt)
+    geq(mv, none, v0)  # v >= 0
+    geq(-mv, none, max(vl + c.speed_tolerance, v0) - v0)  # v <= max(v_ref + tol, v0)
+    for t in np.flatnonzero(dmin < NO_CONFLICT):  # s_t - sigma_t <= D'_t - min_gap
+        geq(-ms[t], only(t), dmin[t] - c.min_gap - (t + 1) * dt * v0)
+    if dmin[-1] < NO_CONFLICT:  # s_H + t_stop v_H - sigma_T <= D'_H - min_gap
+        t_stop = vl / (2.0 * c.terminal_decel)
+        geq(-(ms[-1] + t_stop * mv[-1]), only(h), dmin[-1] - c.min_gap - h * dt * v0 - t_stop * v0)
+    geq(np.zeros((ns, h)), np.eye(ns), 0.0)  # sigma >= 0
     gmat, goff = np.vstack(rows), np.concatenate(offs)
-    cons = {"type": "ineq", "fun": lambda z: gmat @ z + goff, "jac": lambda z: gmat}
-    best = None
-    for start in (np.zeros(nz), np.r_[np.full(h, c.a_min), np.full(h + 2, 50.0)]):  # two starts, keep the best
-        res = minimize(cost, start, jac=True, constraints=[cons], method="SLSQP", options={"ftol": 1e-15, "maxiter": 2000})
-        if best is None or (res.fun < best.fun and np.min(gmat @ res.x + goff) > -1e-7):
-            best = res
-    assert np.min(gmat @ best.x + goff) > -1e-6, best.message
-    return float(best.x[0]), float(best.x[h:].max())
+    z = interior_point(q, lin, gmat, goff)
+    assert np.min(gmat @ z + goff) > -1e-8
+    return float(z[0]), float(z[h:].max())
 
 
-def test_first_control_matches_independent_scipy_qp() -> None:
+def test_first_control_matches_an_independent_qp_solve() -> None:
     rng = np.random.default_rng(7)
     planner = MPCPlanner()
     scenes = [random_scene(rng) for _ in range(10)]

@@ -1,0 +1,98 @@
+"""Closed-loop evaluation: rows, common random numbers, fallbacks, metrics."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from capo.batch import SceneBatch
+from capo.evaluate import episode_seeds, run_episodes
+from capo.metrics import open_loop_metrics, summarize
+from capo.predictors.constant_velocity import ConstantVelocityPredictor
+from capo.predictors.oracle import OraclePredictor
+from planners.base import RoadSpec
+from planners.idm import IDMPlanner
+from planners.stopper import StopperPlanner
+from scenarios.jaywalk import jaywalk_config
+
+CFG = jaywalk_config("test", max_time=8.0)  # short episodes keep the tests quick
+KEYS = {"episode_seed", "outcome", "steps", "distance", "speed", "jerk", "ade", "fde", "control_error",
+        "planner_fallbacks", "prediction_fallbacks"}
+
+
+def test_rows_have_the_paper_columns():
+    rows = run_episodes(CFG, IDMPlanner(), ConstantVelocityPredictor(CFG), episode_seeds(0, 3), k=1)
+    assert len(rows) == 3
+    for r in rows:
+        assert set(r) == KEYS
+        assert r["outcome"] in {"success", "collision", "timeout"}
+        assert 0 <= r["speed"] <= CFG.geometry.speed_limit + 1e-4
+        assert math.isfinite(r["ade"]) and r["ade"] >= 0 and r["control_error"] >= 0
+    s = summarize(rows)
+    for key in ("success_rate", "collisions", "timeouts", "speed", "jerk", "ade", "control_error"):
+        assert key in s
+    assert "speed_se" in s and "success_rate_se" in s and s["episodes"] == 3
+
+
+def test_common_random_numbers_and_batch_independence():
+    seeds = episode_seeds(1, 3)
+    together = run_episodes(CFG, StopperPlanner(), ConstantVelocityPredictor(CFG), seeds, k=1)
+    alone = run_episodes(CFG, StopperPlanner(), ConstantVelocityPredictor(CFG), seeds[2:], k=1)
+    assert together[2] == alone[0]
+
+
+def test_oracle_control_error_is_small_against_itself():
+    """With futures the planner would see anyway (K = 1 oracle), the control error is finite and ADE small."""
+    rows = run_episodes(CFG, IDMPlanner(), OraclePredictor(CFG, seed=0), episode_seeds(0, 2), k=2)
+    assert all(math.isfinite(r["control_error"]) for r in rows)
+    assert all(r["ade"] < 3.0 for r in rows)
+
+
+class RaisingPlanner:
+    differentiable = False
+
+    def plan(self, inp):
+        raise RuntimeError("planner bug")
+
+
+class NaNPlanner:
+    differentiable = False
+
+    def plan(self, inp):
+        return torch.full((inp.batch_size,), float("nan"))
+
+
+class NaNPredictor(ConstantVelocityPredictor):
+    def sample(self, batch: SceneBatch, k: int):
+        out = super().sample(batch, k)
+        out[:, ::2] = float("nan")
+        return out
+
+
+@pytest.mark.parametrize("planner", [RaisingPlanner(), NaNPlanner()])
+def test_bad_planner_is_counted_and_replaced_by_braking(planner):
+    rows = run_episodes(CFG, planner, ConstantVelocityPredictor(CFG), episode_seeds(0, 2), k=1)
+    for r in rows:
+        assert r["planner_fallbacks"] == r["steps"]  # every step braked
+        assert r["distance"] < 30.0  # full braking from 20 m/s stops within ~25 m
+
+
+def test_nan_predictions_are_counted_not_fatal():
+    rows = run_episodes(CFG, IDMPlanner(), NaNPredictor(CFG), episode_seeds(0, 2), k=1)
+    assert sum(r["prediction_fallbacks"] for r in rows) > 0
+    assert all(math.isfinite(r["control_error"]) for r in rows)
+
+
+def test_open_loop_metrics_on_a_known_case():
+    b, n, t = 2, 3, 30
+    past = torch.zeros(b, n, 10, 2)
+    future = torch.zeros(b, n, t, 2)
+    future[..., 0] = 3.0  # every true future 3 m away from standing still
+    batch = SceneBatch(ego=torch.zeros(b, 3), ego_past=torch.zeros(b, 10, 2), agents_past=past,
+                       mask=torch.ones(b, n, dtype=torch.bool), road=RoadSpec(), agents_future=future)
+    m = open_loop_metrics(ConstantVelocityPredictor(CFG), batch, k=2, miss_threshold=2.0)
+    assert m["ade"] == pytest.approx(3.0) and m["fde"] == pytest.approx(3.0)
+    assert m["min_ade"] == pytest.approx(3.0) and m["miss_rate"] == pytest.approx(1.0)
+    assert "nll" not in m
