@@ -14,6 +14,7 @@ from capo.registry import PLANNERS, UnknownNameError
 
 def _progress(description: str, total: int, quiet: bool = False) -> Any:
     """A rich progress bar (a no-op object when quiet)."""
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     if quiet:
@@ -31,7 +32,7 @@ def _progress(description: str, total: int, quiet: bool = False) -> Any:
     class _Bar:
         def __enter__(self) -> "_Bar":
             self.p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                              TimeElapsedColumn(), transient=True, stream=sys.stderr)
+                              TimeElapsedColumn(), transient=True, console=Console(stderr=True))
             self.p.__enter__()
             self.task = self.p.add_task(description, total=total)
             return self
@@ -257,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UnknownNameError, ValueError, FileNotFoundError, TypeError, ImportError) as exc:
+    except (UnknownNameError, ValueError, FileNotFoundError, ImportError) as exc:
         print(f"capo {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,133 @@
+"""Every CLI command at a tiny budget, and a third-party planner installed through its entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from capo.cli import main
+
+
+def test_planners_lists_builtins_with_flag(capsys):
+    assert main(["planners"]) == 0
+    out = capsys.readouterr().out
+    for name, flag in (("idm", "True"), ("stopper", "False"), ("mpc", "False")):
+        line = next(l for l in out.splitlines() if l.startswith(name + " "))
+        assert f"differentiable={flag}" in line
+
+
+def test_eval_json(capsys):
+    assert main(["eval", "--planner", "stopper", "--predictor", "constant_velocity", "--episodes", "2",
+                 "--seed", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("success_rate", "collisions", "timeouts", "speed", "jerk", "ade", "control_error", "episodes",
+                "success_rate_se", "speed_se", "jerk_se", "ade_se", "control_error_se"):
+        assert key in out
+    assert out["episodes"] == 2
+
+
+def test_eval_text_and_unknown_names(capsys):
+    assert main(["eval", "--planner", "idm", "--predictor", "oracle", "--episodes", "1"]) == 0
+    assert "Success Rate" in capsys.readouterr().out
+    assert main(["eval", "--planner", "nope", "--predictor", "oracle"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown planner 'nope'" in err and "idm" in err and "mpc" in err
+    assert main(["eval", "--planner", "idm", "--predictor", "nope"]) == 2
+    assert "known predictors" in capsys.readouterr().err
+
+
+def test_render_gif(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "ep.gif"
+    assert main(["render", "--planner", "idm", "--predictor", "oracle", "--seed", "3", "--out", str(out),
+                 "--max-steps", "5"]) == 0
+    im = Image.open(out)
+    assert im.n_frames == 6
+
+
+def test_collect(tmp_path, capsys):
+    assert main(["collect", "--planner", "idm", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    assert list((tmp_path / "datasets").glob("idm-*.safetensors"))
+    assert "frames" in capsys.readouterr().out
+
+
+def test_train_then_eval_checkpoint(tmp_path, capsys):
+    assert main(["train", "--planner", "idm", "--objective", "nll", "--seed", "0", "--preset", "smoke",
+                 "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    ckpt = out.strip().splitlines()[-1].split("checkpoint: ")[1]
+    assert Path(ckpt).exists() and Path(ckpt).with_suffix(".json").exists()
+    assert main(["eval", "--planner", "idm", "--predictor", ckpt, "--episodes", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1
+
+
+def test_grid_table_plot(tmp_path, capsys):
+    out = tmp_path / "res"
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    for name in ("table.md", "table.tex", "table.csv", "table.json", "results.sqlite"):
+        assert (out / name).exists()
+    first = capsys.readouterr().out
+    assert "0 already done" in first
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert "3 already done, 0 run" in capsys.readouterr().out
+    for fmt in ("md", "latex", "csv", "json"):
+        assert main(["table", str(out), "--format", fmt]) == 0
+        assert capsys.readouterr().out.strip()
+    assert main(["plot", str(out)]) == 0
+    assert list(out.glob("*.png"))
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "eval.episodes=oops"]) == 2
+    assert "eval.episodes" in capsys.readouterr().err
+
+
+def test_third_party_planner_entry_point(tmp_path):
+    """A tiny package declares a planner in its own pyproject; `capo eval` finds and runs it."""
+    pkg = tmp_path / "capo_brake_plugin"
+    (pkg / "capo_brake_plugin").mkdir(parents=True)
+    (pkg / "pyproject.toml").write_text(textwrap.dedent("""
+        [build-system]
+        requires = ["setuptools>=68"]
+        build-backend = "setuptools.build_meta"
+        [project]
+        name = "capo-brake-plugin"
+        version = "0.0.1"
+        [project.entry-points."capo.planners"]
+        gentle_brake = "capo_brake_plugin:GentleBrake"
+    """))
+    (pkg / "capo_brake_plugin" / "__init__.py").write_text(textwrap.dedent('''
+        import torch
+        class GentleBrake:
+            """Always brakes gently."""
+            differentiable = False
+            def plan(self, inp):
+                return torch.full((inp.batch_size,), -1.0)
+    '''))
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(pkg)]
+    subprocess.run(pip, check=True)
+    try:
+        res = subprocess.run([sys.executable, "-m", "capo.cli", "eval", "--planner", "gentle_brake", "--predictor",
+                              "constant_velocity", "--episodes", "1", "--json"], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout)["speed"] < 20.0
+        listed = subprocess.run([sys.executable, "-m", "capo.cli", "planners"], capture_output=True, text=True)
+        assert "gentle_brake" in listed.stdout
+    finally:
+        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-q", "-y", "capo-brake-plugin"], check=False)
+
+
+def test_register_planner_in_process():
+    from capo.registry import PLANNERS, register_planner
+    from planners.stopper import StopperPlanner
+
+    register_planner("stopper_copy", StopperPlanner)
+    try:
+        assert "stopper_copy" in PLANNERS.names()
+        with pytest.raises(ValueError, match="already registered"):
+            register_planner("stopper_copy", StopperPlanner)
+    finally:
+        PLANNERS.unregister("stopper_copy")
