@@ -37,20 +37,20 @@ class MPCConfig:
     speed_tolerance: float = 0.1  # [m/s] v_k <= speed_limit + tolerance (or <= v_0 when already above)
     terminal_decel: float = 6.0  # [m/s^2] b of the terminal "can still stop" row
     condensed: bool = False  # True: eliminate s, v (a and slacks only); False: keep them + dynamics rows
-    eps_abs: float = 1.0e-3  # [-] OSQP tolerance of the first pass (a polished answer is exact)
-    eps_rel: float = 1.0e-3  # [-]
-    eps_refine: float = 1.0e-7  # [-] tolerance of the continued solve when polishing fails
+    eps_abs: float = 3.0e-3  # [-] OSQP tolerance of the first pass (then polished, see the class)
+    eps_rel: float = 3.0e-3  # [-]
+    eps_refine: float = 1.0e-7  # [-] tightest tolerance of the continued passes when polishing fails
     max_iter: int = 4000  # [-] OSQP iteration cap per pass; hitting it counts as a failure
     polish: bool = True  # [-] OSQP solution polishing (active-set refinement)
+    polish_tol: float = 1.0e-6  # [-] a polished solution counts only with residuals below this
     warm_start: bool = True  # [-] start each solve from the previous scene's solution (else from 0)
 
 
 class _QP:
     """One horizon's parametric QP ``min 0.5 x'Px + q(p)'x  s.t.  l(p) <= A x <= u(p)``, one OSQP object.
 
-    Parameters ``p = (v0, a_prev, v_ref, D'_1..D'_H)`` (OSQP_INF where there is no conflict).
-    Decision variables
-    ``x = (a_0..a_{H-1}, [v_1..v_H, s_1..s_H,] sigma_1..sigma_H, sigma_T, sigma_j)``.
+    Parameters ``p = (v0, a_prev, v_ref, D'_1..D'_H)`` (OSQP_INF where there is no conflict);
+    variables ``x = (a_0..a_{H-1}, [v_1..v_H, s_1..s_H,] sigma_1..sigma_H, sigma_T, sigma_j)``.
     """
 
     def __init__(self, c: MPCConfig, horizon: int, dt: float, speed_limit: float) -> None:
@@ -137,6 +137,10 @@ class _QP:
         )  # fmt: skip
         self.solved = int(osqp.SolverStatus.OSQP_SOLVED)
         self._x0, self._y0 = np.zeros(self.n), np.zeros(self.m)
+        # tolerances of the continued passes when polishing fails: sqrt(10) apart, down to eps_refine
+        start = max(c.eps_abs, c.eps_rel)
+        steps = max(int(math.ceil(2 * math.log10(start / c.eps_refine) - 1e-9)), 0) if start > c.eps_refine else 0
+        self.ladder = [max(start * 10 ** (-0.5 * (i + 1)), c.eps_refine) for i in range(steps)]
 
     def vectors(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]``: one CasADi call for the batch."""
@@ -173,11 +177,15 @@ class MPCPlanner:
     ``v^2 / (2b) <= v t_stop`` for ``0 <= v <= v_limit`` the ego can still stop before the conflict
     braking at ``b``. Rows with ``D'_t`` = NO_CONFLICT are inactive (infinite bound). Returns ``a_0``.
 
-    Solver: the states are kept with dynamics rows (sparse; OSQP needs several times fewer
-    iterations than on the condensed, dense form, see ``benchmarks/mpc.py``). Each scene is solved
-    at ``eps_abs``/``eps_rel`` and polished; if polishing fails the solve continues at
-    ``eps_refine``. A failed solve (not ``solved``, or NaN) returns ``a_min`` and increments
-    ``fallbacks``; ``solves`` counts scenes sent to OSQP, ``solver_time`` sums OSQP's run time (s).
+    Solver: the states are kept with dynamics rows (sparse KKT; on the condensed, dense form OSQP
+    needs more iterations and about 3x the time, see ``benchmarks/mpc.py``). Each scene is solved
+    at ``eps_abs``/``eps_rel`` and polished; the polished solution is taken when its residuals are
+    below ``polish_tol`` (OSQP's own "success" only means it beat the ADMM residuals, which a wrong
+    active set can do at a loose tolerance). Otherwise the solve continues from its iterate with
+    tolerances ``sqrt(10)`` tighter per pass, polishing after each; the ``eps_refine`` pass is final.
+    A failed solve (not ``solved``, or NaN) returns ``a_min`` and increments ``fallbacks``;
+    ``solves`` counts scenes sent to OSQP, ``solver_time`` sums OSQP's run time (s) and
+    ``iterations`` its ADMM iterations.
 
     Example:
         >>> planner = MPCPlanner(w_jerk=0.05)
@@ -191,6 +199,7 @@ class MPCPlanner:
         self.solves = 0
         self.fallbacks = 0
         self.solver_time = 0.0  # [s]
+        self.iterations = 0  # ADMM iterations, all passes
         self._qps: dict[tuple[int, float, float], _QP] = {}
 
     def spec(self) -> dict[str, Any]:
@@ -198,7 +207,8 @@ class MPCPlanner:
 
     def __getstate__(self) -> dict[str, Any]:
         # CasADi and OSQP objects do not pickle; they are rebuilt lazily from the config
-        return {"config": self.config, "solves": self.solves, "fallbacks": self.fallbacks, "solver_time": self.solver_time}
+        keep = ("config", "solves", "fallbacks", "solver_time", "iterations")
+        return {k: self.__dict__[k] for k in keep}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -255,13 +265,14 @@ class MPCPlanner:
             if not c.warm_start:
                 qp.reset()
             qp.solver.update(q=q, l=lo, u=hi)
-            res = qp.solver.solve(raise_error=False)
-            self.solver_time += float(res.info.run_time)
-            if c.polish and int(res.info.status_val) == qp.solved and int(res.info.status_polish) != 1:
-                qp.solver.update_settings(eps_abs=c.eps_refine, eps_rel=c.eps_refine)
-                try:  # continue from the unpolished iterate
-                    res = qp.solver.solve(raise_error=False)
-                    self.solver_time += float(res.info.run_time)
+            res = self._pass(qp)
+            if c.polish and int(res.info.status_val) == qp.solved and not self._polished(res):
+                try:  # continue from the iterate with tighter tolerances, polishing after each pass
+                    for eps in qp.ladder:
+                        qp.solver.update_settings(eps_abs=eps, eps_rel=eps)
+                        res = self._pass(qp)
+                        if int(res.info.status_val) != qp.solved or self._polished(res):
+                            break
                 finally:
                     qp.solver.update_settings(eps_abs=c.eps_abs, eps_rel=c.eps_rel)
             a0 = float(res.x[0])
@@ -272,3 +283,15 @@ class MPCPlanner:
         self.fallbacks += 1
         qp.reset()  # a failed iterate must not seed the next scene
         return c.a_min
+
+    def _pass(self, qp: _QP) -> Any:
+        res = qp.solver.solve(raise_error=False)
+        self.solver_time += float(res.info.run_time)
+        self.iterations += int(res.info.iter)
+        return res
+
+    def _polished(self, res: Any) -> bool:
+        # OSQP calls polishing successful when it beats the ADMM residuals, which at a loose
+        # tolerance a wrong active set can do; a right one leaves residuals at round-off.
+        tol = self.config.polish_tol
+        return int(res.info.status_polish) == 1 and res.info.prim_res <= tol and res.info.dual_res <= tol

@@ -28,19 +28,27 @@ def _shr(x: Tensor, k: int) -> Tensor:
 
 
 def splitmix64(x: Tensor) -> Tensor:
-    """SplitMix64 finaliser on an int64 tensor (wrapping arithmetic)."""
+    """SplitMix64-style finaliser on an int64 tensor (wrapping arithmetic).
+
+    The inner xor-shifts use torch's arithmetic shift, which saves a mask per shift
+    (the cost of the pedestrian step is in these tensor ops) at the price of one bit
+    of state; the last one is logical so every output bit stays uniform.
+    """
     z = x + _GOLDEN
-    z = (z ^ _shr(z, 30)) * _MIX1
-    z = (z ^ _shr(z, 27)) * _MIX2
+    z = (z ^ (z >> 30)) * _MIX1
+    z = (z ^ (z >> 27)) * _MIX2
     return z ^ _shr(z, 31)
 
 
 class Noise(Protocol):
-    """What the pedestrian step needs: uniforms and normals of a given trailing shape."""
+    """What the pedestrian model needs: ``[E, *shape]`` uniforms in (0, 1) of a given stream."""
 
     def uniform(self, stream: int, shape: tuple[int, ...]) -> Tensor: ...
 
-    def normal(self, stream: int, shape: tuple[int, ...]) -> Tensor: ...
+
+def box_muller(u1: Tensor, u2: Tensor) -> Tensor:
+    """Standard normals from two independent uniforms in (0, 1)."""
+    return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos(2.0 * math.pi * u2)
 
 
 class CounterNoise:
@@ -64,12 +72,6 @@ class CounterNoise:
         bits = _shr(self._bits(stream, shape), 11).to(torch.float64)
         return ((bits + 0.5) / _TWO53).to(torch.float32)
 
-    def normal(self, stream: int, shape: tuple[int, ...]) -> Tensor:
-        """[E, *shape] float32 standard normal (Box-Muller on two counter streams)."""
-        u1 = self.uniform(stream, shape)
-        u2 = self.uniform(stream + 10_000, shape)
-        return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos(2.0 * math.pi * u2)
-
 
 class GeneratorNoise:
     """Noise from a ``torch.Generator``: ``[E, *shape]`` with E fixed at construction."""
@@ -79,7 +81,5 @@ class GeneratorNoise:
         self.generator = generator
 
     def uniform(self, stream: int, shape: tuple[int, ...]) -> Tensor:
-        return torch.rand((self.n_episodes, *shape), generator=self.generator)
-
-    def normal(self, stream: int, shape: tuple[int, ...]) -> Tensor:
-        return torch.randn((self.n_episodes, *shape), generator=self.generator)
+        # rand can return exactly 0; keep the open interval Box-Muller needs.
+        return torch.rand((self.n_episodes, *shape), generator=self.generator).clamp_min(1e-7)

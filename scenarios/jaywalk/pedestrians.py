@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from .geometry import RoadGeometry
-from .noise import GeneratorNoise, Noise
+from .noise import GeneratorNoise, Noise, box_muller
 
 WALK, PAUSE, CROSS = 0, 1, 2
 
@@ -84,6 +84,7 @@ class PedestrianState:
     beta: Tensor  # [E, M] lateral offset of the short-range goal, m
     speed: Tensor  # [E, M] preferred speed, m/s
     kind: Tensor  # [E, M] int64 index into the type table
+    traits: Tensor  # [E, M, 4] the type's sigma, commitment, stop chance, crossing propensity
     side: Tensor  # [E, M] int64 sidewalk: 0 right, 1 left (target side while crossing)
     mode: Tensor  # [E, M] int64 WALK / PAUSE / CROSS
     timer: Tensor  # [E, M] s: pause time left (>0) or cooldown left (<0)
@@ -120,10 +121,11 @@ def spawn(geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise) -> PedestrianS
     goal = _sample_goals(geo, side, u[..., 3], u[..., 4])
     shares = torch.tensor([t.share for t in cfg.types])
     kind = torch.bucketize(u[..., 5].contiguous(), torch.cumsum(shares / shares.sum(), 0)[:-1])
-    speed = (cfg.speed_mean + cfg.speed_std * noise.normal(1, (m,))).clamp(1.2, 2.8)
+    speed = (cfg.speed_mean + cfg.speed_std * box_muller(u[..., 6], noise.uniform(1, (m,)))).clamp(1.2, 2.8)
     zeros = torch.zeros_like(speed)
     return PedestrianState(pos=pos, vel=torch.zeros_like(pos), goal=goal, beta=zeros, speed=speed,
-                           kind=kind, side=side, mode=torch.zeros_like(side), timer=zeros.clone())
+                           kind=kind, traits=_type_table(cfg)[kind], side=side, mode=torch.zeros_like(side),
+                           timer=zeros.clone())
 
 
 def _unit(v: Tensor, eps: float = 1e-6) -> Tensor:
@@ -143,14 +145,14 @@ def _avoidance(pos: Tensor, radius: float, window: int = 3) -> Tensor:
         return torch.zeros_like(pos)
     order = pos[..., 0].argsort(dim=1)  # [E, M]
     sorted_pos = pos.gather(1, order[..., None].expand(-1, -1, 2))
-    offsets = torch.cat([torch.arange(-w, 0), torch.arange(1, w + 1)])  # [2w]
-    nb = (torch.arange(m)[:, None] + offsets).clamp(0, m - 1)  # [M, 2w] indices into the sorted order
-    valid = (torch.arange(m)[:, None] + offsets >= 0) & (torch.arange(m)[:, None] + offsets < m)
-    diff = sorted_pos[:, :, None, :] - sorted_pos[:, nb]  # [E, M, 2w, 2]
-    dist = diff.norm(dim=-1)
-    strength = ((radius - dist) / radius).clamp_min(0.0) * valid * (dist > 1e-6)
-    push_sorted = (strength[..., None] * diff / dist.clamp_min(1e-6)[..., None]).sum(dim=2)
-    return torch.zeros_like(pos).scatter_(1, order[..., None].expand(-1, -1, 2), push_sorted)
+    far = torch.full((e, w, 2), 1.0e6)  # sentinels beyond any radius
+    padded = torch.cat([far, sorted_pos, far], dim=1)  # [E, M + 2w, 2]
+    windows = padded.unfold(1, 2 * w + 1, 1)  # [E, M, 2, 2w + 1], a view
+    diff = sorted_pos[..., None] - windows  # the centre column is the pedestrian itself: zero
+    dist = diff.norm(dim=2, keepdim=True)
+    strength = ((radius - dist) / (radius * dist.clamp_min(1e-6))).clamp_min(0.0) * (dist > 1e-6)
+    push_sorted = (strength * diff).sum(dim=-1)
+    return torch.empty_like(pos).scatter_(1, order[..., None].expand(-1, -1, 2), push_sorted)
 
 
 def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise,
@@ -165,10 +167,9 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     """
     dt = geo.dt
     m = state.pos.shape[1]
-    table = _type_table(cfg)[state.kind]  # [E, M, 4]
-    sigma, commit, stop_chance, propensity = table.unbind(-1)
-    u = noise.uniform(2, (m, 6))
-    z = noise.normal(3, (m,))
+    sigma, commit, stop_chance, propensity = state.traits.unbind(-1)
+    u = noise.uniform(2, (m, 7))  # one draw per step: hashing dominates the cost of counter noise
+    z = box_muller(u[..., 5], u[..., 6])
     walking, paused, crossing = state.mode == WALK, state.mode == PAUSE, state.mode == CROSS
 
     # Walking: short-range goal 4 m along the path to the long-range goal, offset by beta.
@@ -192,8 +193,9 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     start_cross = walking & (u[..., 0] < -torch.expm1(-hazard * dt))
 
     # Pause outside a shop: the per-door chance spread over the steps spent passing the door.
-    doors = geo.shop_doors()
-    near_door = (state.pos[..., 0:1] - doors).abs().amin(dim=-1) < cfg.shop_radius
+    # Doors are evenly spaced: the distance to the nearest one is a folded remainder.
+    phase = torch.remainder(state.pos[..., 0] - (geo.x_min + geo.shop_offset), geo.shop_spacing)
+    near_door = torch.minimum(phase, geo.shop_spacing - phase) < cfg.shop_radius
     steps_at_door = 2.0 * cfg.shop_radius / (state.speed * dt)
     p_stop = 1.0 - (1.0 - stop_chance) ** (1.0 / steps_at_door)
     start_pause = walking & ~start_cross & near_door & (state.timer >= 0.0) & (u[..., 1] < p_stop)
@@ -239,6 +241,7 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     goal = torch.where(redraw[..., None], new_goal, state.goal)
     beta = torch.where(keep_walking, beta, torch.where(arrived, torch.zeros_like(beta), state.beta))
     return PedestrianState(pos=pos, vel=vel, goal=goal, beta=beta, speed=state.speed, kind=state.kind,
+                           traits=state.traits,
                            side=side, mode=mode, timer=timer)
 
 

@@ -1,4 +1,4 @@
-"""MPC planner: first control against an independent QP solve (numpy/scipy.linalg), fallbacks, pickling, batching."""
+"""MPC planner: first control against an independent QP solve, closed loop, fallbacks, pickling, batching."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import math
 import pickle
 
 import numpy as np
-import pytest
 import torch
 from scipy.linalg import lu_factor, lu_solve
 
@@ -29,7 +28,8 @@ def scene(ego: list[float], agents: np.ndarray, futures: np.ndarray, mask: list[
 
 
 def cat(scenes: list[PlannerInput]) -> PlannerInput:
-    return PlannerInput(*(torch.cat([getattr(s, f) for s in scenes]) for f in ("ego", "agents", "futures", "mask")), ROAD)
+    fields = ("ego", "agents", "futures", "mask")
+    return PlannerInput(*(torch.cat([getattr(s, f) for s in scenes]) for f in fields), ROAD)
 
 
 def static_agent(x: float, v: float, a: float = 0.0, t: int = 30, y: float = 1.75) -> PlannerInput:
@@ -37,7 +37,7 @@ def static_agent(x: float, v: float, a: float = 0.0, t: int = 30, y: float = 1.7
 
 
 def random_scene(rng: np.random.Generator, t: int = 30) -> PlannerInput:
-    """Two agents: one static or crossing pedestrian near the lane, one random; random ego speed and last accel."""
+    """Two agents around the lane, each static or walking; random ego speed and last acceleration."""
     n = 2
     steps = np.arange(1, t + 1)[:, None] * ROAD.dt
     agents = np.zeros((n, 2))
@@ -154,9 +154,10 @@ def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
 
 
 def test_first_control_matches_an_independent_qp_solve() -> None:
+    """40 random scenes and 3 fixed ones through one warm-started planner, each against the reference."""
     rng = np.random.default_rng(7)
     planner = MPCPlanner()
-    scenes = [random_scene(rng) for _ in range(10)]
+    scenes = [random_scene(rng) for _ in range(40)]
     scenes += [static_agent(40.0, 20.0), static_agent(12.0, 18.0, -2.0), static_agent(1e3, 15.0, 9.0, y=9.0)]
     slacks = []
     for s in scenes:
@@ -167,7 +168,7 @@ def test_first_control_matches_an_independent_qp_solve() -> None:
     assert planner.fallbacks == 0
 
 
-def rollout(planner: MPCPlanner, x_agent: float, v: float, steps: int, y: float = 1.75) -> tuple[list[float], list[float], list[float]]:
+def rollout(planner: MPCPlanner, x_agent: float, v: float, steps: int, y: float = 1.75) -> tuple[list[float], ...]:
     """Closed loop with a static agent; integrate s, v with the first control at dt = 0.1."""
     x, a = 0.0, 0.0
     gaps, speeds, accels = [], [], []
@@ -221,7 +222,8 @@ def test_pickle_round_trip_gives_the_same_controls() -> None:
     planner = MPCPlanner(w_jerk=0.05)
     before = planner.plan(batch)
     clone = pickle.loads(pickle.dumps(planner))
-    assert clone.config == planner.config and clone.spec() == planner.spec() == {"name": "mpc", "config": clone.spec()["config"]}
+    assert clone.config == planner.config and clone.spec() == planner.spec()
+    assert planner.spec()["name"] == "mpc"
     assert pickle.loads(pickle.dumps(planner.spec()))["config"]["w_jerk"] == 0.05
     torch.testing.assert_close(clone.plan(batch), before, atol=1e-6, rtol=0)
 
@@ -248,7 +250,10 @@ def test_horizons_out_of_bounds_history_no_agents_and_dtype() -> None:
     for a_prev in (-25.0, 12.0):  # far outside the bounds: clipped, still feasible
         out = float(planner.plan(static_agent(1e3, 10.0, a_prev, y=9.0))[0])
         assert planner.config.a_min <= out <= planner.config.a_max
-    empty = PlannerInput(torch.tensor([[0.0, 15.0, 0.0]]), torch.zeros(1, 0, 2), torch.zeros(1, 0, 1, 30, 2), torch.zeros(1, 0, dtype=torch.bool), ROAD)
+    empty = PlannerInput(
+        torch.tensor([[0.0, 15.0, 0.0]]), torch.zeros(1, 0, 2), torch.zeros(1, 0, 1, 30, 2),
+        torch.zeros(1, 0, dtype=torch.bool), ROAD,
+    )  # fmt: skip
     assert float(planner.plan(empty)[0]) > 1.0
     f32 = static_agent(30.0, 15.0)
     f32 = PlannerInput(f32.ego.float(), f32.agents.float(), f32.futures.float(), f32.mask, ROAD)
@@ -256,8 +261,7 @@ def test_horizons_out_of_bounds_history_no_agents_and_dtype() -> None:
     assert planner.fallbacks == 0 and not MPCPlanner.differentiable
 
 
-@pytest.mark.parametrize("condensed", [True])
-def test_condensed_form_agrees(condensed: bool) -> None:
+def test_condensed_form_agrees() -> None:
     rng = np.random.default_rng(5)
     batch = cat([random_scene(rng) for _ in range(6)])
-    torch.testing.assert_close(MPCPlanner(condensed=condensed).plan(batch), MPCPlanner().plan(batch), atol=1e-4, rtol=0)
+    torch.testing.assert_close(MPCPlanner(condensed=True).plan(batch), MPCPlanner().plan(batch), atol=1e-4, rtol=0)

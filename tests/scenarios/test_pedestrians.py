@@ -20,8 +20,8 @@ def run(sim: JaywalkSim, steps: int) -> None:
 
 
 def test_counter_noise_is_batch_independent():
-    a = CounterNoise(torch.tensor([5, 7, 9]), step=3).normal(1, (4,))
-    b = CounterNoise(torch.tensor([7]), step=3).normal(1, (4,))
+    a = CounterNoise(torch.tensor([5, 7, 9]), step=3).uniform(1, (4,))
+    b = CounterNoise(torch.tensor([7]), step=3).uniform(1, (4,))
     torch.testing.assert_close(a[1], b[0])
     u = CounterNoise(torch.arange(200), step=0).uniform(0, (50,))
     assert 0.0 < float(u.min()) and float(u.max()) < 1.0
