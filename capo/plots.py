@@ -63,8 +63,9 @@ def _outcomes_plot(report: Report, path: Path) -> None:
                 a, b = wilson_interval(k, n)
                 xs.append(i - 0.4 + width * (j + 0.5))
                 ys.append(100 * k / n)
-                lo.append(100 * (k / n - a))
-                hi.append(100 * (b - k / n))
+                # Rounding can put a Wilson bound a hair past the estimate at 0 or n hits.
+                lo.append(max(0.0, 100 * (k / n - a)))
+                hi.append(max(0.0, 100 * (b - k / n)))
             ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o", capsize=3, label=planner)
         ax.set_ylabel(title)
         ax.grid(axis="y", alpha=0.3)
