@@ -117,8 +117,8 @@ def _build(cls: Any, data: Mapping[str, Any], where: str = "") -> Any:
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - known)
     if unknown:
-        prefix = f"{where}." if where else ""
-        raise ConfigError(f"unknown field {prefix}{unknown[0]!r}; known fields of {where or 'the grid'}: "
+        name = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise ConfigError(f"unknown field {name!r}; known fields of {where or 'the grid'}: "
                           f"{', '.join(sorted(known))}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     return cls(**kwargs)

@@ -2,7 +2,9 @@
 
 The parametric QP is built once per (horizon, dt, speed limit) with CasADi; its constant
 ``P``, ``A`` and the CasADi function ``p -> (q, l, u)`` feed one ``osqp.OSQP`` object that is
-set up once and re-solved per scene (``update`` + warm start + polish). Not differentiable in torch.
+set up once and re-solved per scene (``update`` + warm start + polish). Not differentiable in torch;
+``MPCPlanner.control_gradient`` gives ``d a_0 / d futures`` from the KKT system of the solution's
+active set instead (see there why not from OSQP's own adjoint derivatives).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from torch import Tensor
 from .base import NO_CONFLICT, PlannerInput, conflict_gaps
 
 OSQP_INF = 1.0e30  # OSQP treats bounds at or beyond this as infinite
+KKT_REG = 1.0e-9  # [-] dual regularisation of the active-set KKT factorisation (then refined away)
+KKT_ACTIVE_TOL = 1.0e-6  # [-] a row with a multiplier counts as active within this (relative) distance
 
 
 @dataclass(frozen=True)
@@ -120,9 +124,18 @@ class _QP:
         zero = ca.DM.zeros(x.shape[0])
         g0 = ca.substitute(g, x, zero)
         self.qlu = ca.Function("qlu", [p], [ca.substitute(grad, x, zero), lo - g0, hi - g0])
+        # d(q, l, u) / d(D'_1..D'_H): constant, as D' enters the stop bounds additively. Kept as
+        # (entries that depend on D', their Jacobian rows [r, H]) for each of q, l, u.
+        jacs = [ca.jacobian(z, d) for z in self.qlu(p)]
+        if any(ca.depends_on(j, p) for j in jacs):
+            raise AssertionError("the QP data is not affine in the conflict distances D'")
+        jacs = [np.asarray(j) for j in ca.Function("dqlu", [p], jacs)(ca.DM.zeros(p.shape[0]))]
+        self.d_qlu = [(np.flatnonzero(j.any(axis=1)), j[j.any(axis=1)]) for j in jacs]
         hess_dm, jac_dm = ca.Function("mats", [p], [hess, jac])(ca.DM.zeros(p.shape[0]))
         self.P = sparse.triu(sparse.csc_matrix(hess_dm.sparse()), format="csc")
         self.A = sparse.csc_matrix(jac_dm.sparse())
+        self._p_full = sparse.csc_matrix(hess_dm.sparse())  # both triangles, for the KKT system
+        self._a_rows = self.A.tocsr()
         self.n, self.m, self.n_param = self.A.shape[1], self.A.shape[0], p.shape[0]
         self._maps: dict[int, Any] = {}
         q0, l0, u0 = (np.asarray(z).ravel() for z in self.qlu(ca.DM.zeros(p.shape[0])))
@@ -153,6 +166,48 @@ class _QP:
         out = f(params.T)
         # C-contiguous rows: OSQP's bindings read the raw buffer of what they are given
         return tuple(np.ascontiguousarray(np.asarray(z).T) for z in out)  # type: ignore[return-value]
+
+    def sensitivity(
+        self, x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``d x[0] / d (q, l, u)`` at the solution ``(x, y)`` of the QP with bounds ``lo, hi``.
+
+        Active set: the equality rows and every row whose multiplier is nonzero (``y > 0``: upper,
+        ``y < 0``: lower) and whose bound is met within ``KKT_ACTIVE_TOL``. With ``A_a`` its rows and
+        ``b_a`` their bounds, ``x`` solves ``[P A_a'; A_a 0] [x; y_a] = [-q; b_a]``, so one solve of
+        that symmetric system with right-hand side ``[e_0; 0]`` gives ``[w; z]``: ``d x_0 / d q = -w``,
+        ``d x_0 / d b_a = z`` (an equality row's ``z`` goes to ``u``, its ``l`` gets 0). The system
+        is factorised with ``-KKT_REG`` on the dual diagonal (it is singular when the active rows are
+        dependent, e.g. once the ego is stopped) and refined against the exact one; dependent rows
+        then share their sensitivity (exact for bound changes that keep them consistent).
+        """
+        from scipy import sparse
+        from scipy.sparse.linalg import splu
+
+        ax = self._a_rows @ x
+        scale = KKT_ACTIVE_TOL * np.maximum(1.0, np.abs(np.where(y > 0, hi, lo)))
+        eq = lo == hi
+        upper = ~eq & (y > 0) & (hi < OSQP_INF) & (hi - ax <= scale)
+        lower = ~eq & (y < 0) & (lo > -OSQP_INF) & (ax - lo <= scale)
+        act = np.flatnonzero(eq | upper | lower)
+        rows = self._a_rows[act]
+        k = act.size
+        kkt = sparse.bmat([[self._p_full, rows.T], [rows, None]], format="csc")
+        reg = sparse.diags(np.r_[np.zeros(self.n), np.full(k, KKT_REG)], format="csc")
+        lu = splu((kkt - reg).tocsc())
+        rhs = np.zeros(self.n + k)
+        rhs[0] = 1.0
+        sol = lu.solve(rhs)
+        for _ in range(20):  # iterative refinement: removes the regularisation
+            res = rhs - kkt @ sol
+            if np.abs(res).max() <= 1e-14 * (1.0 + np.abs(sol).max()):
+                break
+            sol += lu.solve(res)
+        w, z = sol[: self.n], sol[self.n :]
+        dl, du = np.zeros(self.m), np.zeros(self.m)
+        du[act] = np.where(lower[act], 0.0, z)
+        dl[act] = np.where(lower[act], z, 0.0)
+        return -w, dl, du
 
     def reset(self) -> None:
         """Next solve starts from x = 0, y = 0."""
@@ -187,6 +242,10 @@ class MPCPlanner:
     ``solves`` counts scenes sent to OSQP, ``solver_time`` sums OSQP's run time (s) and
     ``iterations`` its ADMM iterations.
 
+    ``control_gradient(inp)`` gives ``d a_0 / d futures`` ``[B, N, K, T, 2]`` from the KKT system of
+    the solution's active set (one solve and one sparse KKT solve per scene); ``gradient_fallbacks``
+    counts the scenes whose gradient is zero because the solve or the sensitivity failed.
+
     Example:
         >>> planner = MPCPlanner(w_jerk=0.05)
         >>> accel = planner.plan(inp)  # [B] m/s^2
@@ -200,6 +259,7 @@ class MPCPlanner:
         self.fallbacks = 0
         self.solver_time = 0.0  # [s]
         self.iterations = 0  # ADMM iterations, all passes
+        self.gradient_fallbacks = 0  # scenes of control_gradient left at zero (failed solve or KKT)
         self._qps: dict[tuple[int, float, float], _QP] = {}
 
     def spec(self) -> dict[str, Any]:
@@ -207,10 +267,11 @@ class MPCPlanner:
 
     def __getstate__(self) -> dict[str, Any]:
         # CasADi and OSQP objects do not pickle; they are rebuilt lazily from the config
-        keep = ("config", "solves", "fallbacks", "solver_time", "iterations")
+        keep = ("config", "solves", "fallbacks", "solver_time", "iterations", "gradient_fallbacks")
         return {k: self.__dict__[k] for k in keep}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        self.gradient_fallbacks = 0  # absent from states pickled before control_gradient existed
         self.__dict__.update(state)
         self._qps = {}
 
@@ -255,10 +316,105 @@ class MPCPlanner:
             qp = self.qp(horizon, inp.road.dt, inp.road.speed_limit)
             q, lo, hi = qp.vectors(self.parameters(inp.index(torch.as_tensor(idx))))
             for j, i in enumerate(idx):
-                out[i] = self._solve(qp, q[j], lo[j], hi[j])
+                out[i] = self._solve(qp, q[j], lo[j], hi[j])[0]
         return torch.as_tensor(out, dtype=inp.futures.dtype)
 
-    def _solve(self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    def control_gradient(self, inp: PlannerInput) -> Tensor:
+        """``d a_0 / d futures``: ``[B, N, K, T, 2]``, dtype of ``inp.futures`` (the adjoint of ``plan``).
+
+        Each scene is solved as in ``plan`` (counted in ``solves``), then differentiated once:
+        ``_QP.sensitivity`` solves the KKT system of the solution's active set for ``d a_0 / d (q,
+        l, u)``, which the constant Jacobian ``d (q, l, u) / d D'`` of the QP data turns into ``d a_0
+        / d D'_t`` (``t = 1..H``; ``D'_t`` is the bound of stop row ``t`` and, for ``t = H``, of the
+        terminal row too). ``D'_t = min_{t' <= t} min_{n, k} gap[n, k, t']`` has derivative 1 in the
+        x coordinate of the point attaining it (the first argmin at ties: earliest ``t'``, then
+        lowest ``n``, then ``k``) and 0 in every other coordinate, so each future point collects
+        ``d a_0 / d D'_t`` of every ``t`` it attains. The y coordinates only move a point in or out
+        of the lateral band: 0 almost everywhere. A ``D'_t`` attained by a current position (step 0,
+        not a future) gives nothing; masked agents, non-conflicting points and ``D'_t`` = NO_CONFLICT
+        get 0. This is the gradient of the piecewise-smooth ``plan`` wherever ``plan`` is
+        differentiable (unique argmins, strict complementarity), a one-sided derivative at its kinks
+        (e.g. a tie, a static agent whose current position attains every ``D'_t``). The clip of
+        ``a_0`` into ``[a_min, a_max]`` is not differentiated (the QP's own bounds keep it inside).
+
+        Why not OSQP's adjoint (``adjoint_derivative_compute(dx=e_0)`` then
+        ``adjoint_derivative_get_vec()``, osqp 1.1.3, no special setup needed): on this QP its
+        linear solve (an embedded, 1e-6-perturbed KKT system with fixed refinement) is not
+        reliable. It agrees with this KKT solve to 1e-6 on most scenes, but is 1 % off on some hard
+        stops and gave 0.53 instead of 4.0 (central differences: 4.0) on one of ~450 random scenes,
+        whatever its scaling or tolerance.
+
+        Cost: ``plan`` plus one sparse LU of the active-set KKT system (``n + |active|`` ~ 250 at
+        T = 30, ~1 ms) per scene. A scene whose solve fails (see ``plan``), whose ego state is not
+        finite or whose sensitivity fails or is not finite gets a zero gradient and increments
+        ``gradient_fallbacks`` (not ``fallbacks``, which counts ``plan``'s).
+        """
+        b, n, k, horizon = inp.futures.shape[:4]
+        grad = np.zeros((b, n, k, horizon, 2))
+        if b == 0:
+            return torch.as_tensor(grad, dtype=inp.futures.dtype)
+        ok = np.isfinite(inp.ego.detach().to(torch.float64).cpu().numpy()).all(axis=1)
+        if horizon == 0:
+            ok[:] = False
+        self.gradient_fallbacks += int((~ok).sum())
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            sub = inp.index(torch.as_tensor(idx))
+            qp = self.qp(horizon, inp.road.dt, inp.road.speed_limit)
+            q, lo, hi = qp.vectors(self.parameters(sub))
+            src_nk, src_t = self._conflict_sources(sub)  # [b', H]: the point attaining each D'_t
+            for j, i in enumerate(idx):
+                _, res = self._solve(qp, q[j], lo[j], hi[j], count_failure=False)
+                d_bound = None if res is None else self._bound_sensitivity(qp, res, lo[j], hi[j])
+                if d_bound is None:
+                    self.gradient_fallbacks += 1
+                    continue
+                use = src_t[j] >= 1  # a D'_t attained by a future point (step 0 = now is no future)
+                flat = grad[i, ..., 0].reshape(n * k, horizon)  # view
+                np.add.at(flat, (src_nk[j, use], src_t[j, use] - 1), d_bound[use])
+        return torch.as_tensor(grad, dtype=inp.futures.dtype)
+
+    def _conflict_sources(self, inp: PlannerInput) -> tuple[np.ndarray, np.ndarray]:
+        """For each ``D'_t`` (``t = 1..H``): flat agent-sample index and step of the point attaining it.
+
+        ``[B, H]`` int each; the step is -1 where ``D'_t`` is NO_CONFLICT (no point attains it).
+        """
+        with torch.no_grad():
+            gaps = conflict_gaps(inp, self.config.lateral_margin).to(torch.float64).cpu().numpy()
+        b, horizon = inp.batch_size, inp.futures.shape[3]
+        nk_src = np.zeros((b, horizon), dtype=np.int64)
+        t_src = np.full((b, horizon), -1, dtype=np.int64)
+        if gaps.size == 0:
+            return nk_src, t_src
+        gaps = gaps.reshape(b, -1, horizon + 1)
+        step_min = gaps.min(axis=1)  # [B, T+1] D_t
+        step_arg = gaps.argmin(axis=1)  # first (n, k) at ties
+        rows = np.arange(b)
+        best, best_t = step_min[:, 0].copy(), np.zeros(b, dtype=np.int64)
+        for t in range(1, horizon + 1):
+            closer = step_min[:, t] < best  # strict: the earliest step wins a tie
+            best = np.where(closer, step_min[:, t], best)
+            best_t = np.where(closer, t, best_t)
+            hit = best < NO_CONFLICT
+            t_src[:, t - 1] = np.where(hit, best_t, -1)
+            nk_src[:, t - 1] = step_arg[rows, best_t]
+        return nk_src, t_src
+
+    def _bound_sensitivity(self, qp: _QP, res: Any, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        """``d a_0 / d D'_1..D'_H`` ``[H]`` at the solution ``res``, ``None`` when it fails."""
+        try:
+            x, y = np.array(res.x, dtype=np.float64), np.array(res.y, dtype=np.float64)
+            d_qlu = qp.sensitivity(x, y, lo, hi)
+            # chain rule through the entries of (q, l, u) that depend on D'
+            d_bound = sum(dv[rows] @ jac for dv, (rows, jac) in zip(d_qlu, qp.d_qlu))
+        except Exception:  # noqa: BLE001 - a failed sensitivity is a zero gradient, never an exception
+            return None
+        return d_bound if np.isfinite(d_bound).all() else None
+
+    def _solve(
+        self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, count_failure: bool = True
+    ) -> tuple[float, Any]:
+        """One scene: (first control, OSQP result); a failed solve gives ``(a_min, None)``."""
         c = self.config
         self.solves += 1
         try:
@@ -277,12 +433,13 @@ class MPCPlanner:
                     qp.solver.update_settings(eps_abs=c.eps_abs, eps_rel=c.eps_rel)
             a0 = float(res.x[0])
             if int(res.info.status_val) == qp.solved and math.isfinite(a0):
-                return min(max(a0, c.a_min), c.a_max)
+                return min(max(a0, c.a_min), c.a_max), res
         except Exception:  # noqa: BLE001 - a solver error is a failed solve, never an exception
             pass
-        self.fallbacks += 1
+        if count_failure:
+            self.fallbacks += 1
         qp.reset()  # a failed iterate must not seed the next scene
-        return c.a_min
+        return c.a_min, None
 
     def _pass(self, qp: _QP) -> Any:
         res = qp.solver.solve(raise_error=False)
