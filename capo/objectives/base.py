@@ -1,0 +1,255 @@
+"""Objective protocol, weight options and the weighted-NLL reduction shared by every weighted objective.
+
+An objective holds its planner (as decision-focused-learning losses hold their solver)
+and maps ``(model, batch)`` to a scalar loss plus named float terms to log::
+
+    objective = build_objective("cf_max", planner, k=10)
+    loss, terms = objective.loss(model, batch)   # terms["loss"], terms["nll"], ...
+    objective.estimator                          # how the loss/weights were estimated
+    objective.stats                              # cumulative counters (ints)
+
+Weighted objectives (paper eq. whatif-loss) reduce as
+
+    L = sum_{b,n valid} w_bn * (-log q(y_bn | x_b)) / (number of valid agents in the batch)
+
+so uniform weights ``w = 1`` give the ``nll`` objective exactly. Weights are constants
+(detached). Non-finite weights become 0 (counted in ``stats["nan_batches"]``); a batch
+whose weights are all zero gives ``0 * sum(log q)`` (finite, zero gradient,
+``stats["zero_weight_batches"]``); a batch without a valid agent gives a zero loss
+(``stats["empty_batches"]``) without calling the planner.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar, Literal
+
+import torch
+from torch import Tensor, nn
+
+from capo.batch import SceneBatch
+from planners.base import PlannerInput
+
+Normalize = Literal["none", "batch_mean", "sum_to_count"]
+STAT_KEYS = ("batches", "planner_calls", "planner_rows", "zero_weight_batches", "nan_batches", "empty_batches",
+             "fallback_batches")
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """An objective without options."""
+
+
+@dataclass(frozen=True)
+class WeightOptions:
+    """How raw weights become the weights of the NLL. Defaults are the paper's raw ``w``.
+
+    ``floor``: ``w := max(w, floor)`` for valid agents, before normalising (so every
+    agent keeps some likelihood signal). ``normalize``:
+
+    - ``"none"``: raw weights (paper eq. whatif-loss);
+    - ``"batch_mean"``: divide by the mean weight over the batch's valid agents (the
+      loss is then on the scale of the NLL whatever the planner's units);
+    - ``"sum_to_count"``: per scene, scale so the valid agents' weights sum to their
+      count (each scene contributes like in ``nll``; all-zero scenes stay zero).
+    """
+
+    normalize: Normalize = "none"
+    floor: float = 0.0  # [weight units: m/s^2 for control-based weights]
+
+    def __post_init__(self) -> None:
+        if self.normalize not in ("none", "batch_mean", "sum_to_count"):
+            raise ValueError(f"normalize must be 'none', 'batch_mean' or 'sum_to_count', got {self.normalize!r}")
+        if not self.floor >= 0.0:
+            raise ValueError(f"floor must be >= 0, got {self.floor}")
+
+    def apply(self, w: Tensor, valid: Tensor) -> Tensor:
+        """Raw finite weights ``[B, N]`` (0 where not valid) -> the NLL's weights ``[B, N]``."""
+        zero = torch.zeros_like(w)
+        w = torch.where(valid, w.clamp_min(self.floor), zero)
+        if self.normalize == "batch_mean":
+            mean = w.sum() / valid.sum().clamp_min(1)
+            return w / mean if mean > 0 else w
+        if self.normalize == "sum_to_count":
+            total = w.sum(dim=1, keepdim=True)
+            count = valid.sum(dim=1, keepdim=True).to(w.dtype)
+            return torch.where(total > 0, w * count / total.clamp_min(torch.finfo(w.dtype).tiny), zero)
+        return w
+
+
+def make_options(cls: type, objective: str, options: dict[str, Any]) -> Any:
+    """``cls(**options)`` with a message naming the objective and its options on a bad key."""
+    known = [f.name for f in fields(cls)]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"objective {objective!r} has no option(s) {', '.join(unknown)}; "
+                        f"its options: {', '.join(known) or '(none)'}")
+    return cls(**options)
+
+
+# --- helpers shared by the objectives ----------------------------------------------------------
+
+
+def zero_loss(model: nn.Module) -> Tensor:
+    """A scalar 0 connected to every parameter (backward gives zero gradients)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        return torch.zeros(())
+    return sum((0.0 * p.sum() for p in params), torch.zeros((), dtype=params[0].dtype))
+
+
+def per_sample_input(inp: PlannerInput, futures: Tensor) -> PlannerInput:
+    """One planning problem per joint sample: ``futures [B, N, K, T, 2]`` -> ``B*K`` scenes with K = 1.
+
+    Scene-major (row ``b*K + k``). A planner given ``[B, N, K, T, 2]`` would plan against
+    the worst case over the K samples; ``pi(yhat_k)`` needs each sample on its own.
+    """
+    b, n, k = futures.shape[:3]
+    fut = futures.transpose(1, 2).reshape(b * k, n, 1, *futures.shape[3:])
+    rep = lambda x: x.repeat_interleave(k, dim=0)  # noqa: E731
+    return PlannerInput(ego=rep(inp.ego), agents=rep(inp.agents), futures=fut, mask=rep(inp.mask), road=inp.road)
+
+
+def log_prob_of(model: nn.Module, batch: SceneBatch, futures: Tensor) -> Tensor:
+    """``log q(futures | x)`` ``[B, N, K]`` for futures ``[B, N, K, T, 2]`` held fixed.
+
+    Uses the model's ``log_prob_futures`` when it has one (R2P2), else ``log_prob`` once
+    per sample on a batch whose ``agents_future`` is that sample.
+    """
+    fn = getattr(model, "log_prob_futures", None)
+    if fn is not None:
+        return fn(batch, futures)
+    return torch.stack([model.log_prob(replace(batch, agents_future=futures[:, :, j]))
+                        for j in range(futures.shape[2])], dim=2)
+
+
+def logged_nll(model: nn.Module, batch: SceneBatch) -> float:
+    """Mean ``-log q(y_n | x)`` over valid agents, without a graph (for logging)."""
+    with torch.no_grad():
+        logq = model.log_prob(batch)
+    valid = batch.mask
+    return float(-torch.where(valid, logq, torch.zeros_like(logq)).sum() / valid.sum().clamp_min(1))
+
+
+def finite_agents(samples: Tensor) -> Tensor:
+    """``[B, N]`` bool: every sample of the agent is finite. ``samples [B, N, K, T, 2]``."""
+    return torch.isfinite(samples).flatten(2).all(dim=-1)
+
+
+def standing_still(samples: Tensor, batch: SceneBatch) -> Tensor:
+    """Samples with non-finite agents replaced by the agent standing still (planner-safe input)."""
+    bad = ~finite_agents(samples)
+    if not bad.any():
+        return samples
+    still = batch.agents_now[:, :, None, None, :].to(samples.dtype).expand_as(samples)
+    return torch.where(bad[:, :, None, None, None], still.nan_to_num(0.0, 0.0, 0.0), samples)
+
+
+def require_likelihood(objective: str, model: Any) -> None:
+    if not getattr(model, "has_likelihood", False) or not callable(getattr(model, "log_prob", None)):
+        raise TypeError(f"objective {objective!r} trains a likelihood model (has_likelihood, log_prob(batch) "
+                        f"[B, N]); got {type(model).__name__}")
+
+
+# --- the base class ---------------------------------------------------------------------------
+
+
+class Objective:
+    """Base of every objective: ``Objective(planner, **options)``, ``loss(model, batch)``.
+
+    Class attributes: ``name`` (registry name), ``predictor`` (the predictor it trains by
+    default), ``Options`` (frozen dataclass of its options), ``metric_key`` (the term a
+    held-out evaluation should select on), ``samples_option`` (the option that
+    ``TrainConfig.k`` sets, if any). Instances: ``planner``, ``options``, ``estimator``
+    (str), ``stats`` (cumulative ints, keys ``STAT_KEYS``).
+    """
+
+    name: ClassVar[str] = "objective"
+    predictor: ClassVar[str] = "r2p2"
+    Options: ClassVar[type] = NoOptions
+    metric_key: ClassVar[str] = "loss"
+    samples_option: ClassVar[str | None] = None
+
+    def __init__(self, planner: Any, **options: Any) -> None:
+        self.planner = planner
+        self.options = make_options(self.Options, self.name, options)
+        self.estimator = "likelihood"
+        self.stats: dict[str, int] = {k: 0 for k in STAT_KEYS}
+        self._fallback = False
+
+    def set_options(self, **options: Any) -> None:
+        """Replace some options (e.g. the sample count from a training config)."""
+        current = {f.name: getattr(self.options, f.name) for f in fields(self.options)}
+        self.options = make_options(self.Options, self.name, {**current, **options})
+
+    def check_model(self, model: Any) -> None:
+        """Raise ``TypeError`` when ``model`` is not a predictor this objective can train."""
+        require_likelihood(self.name, model)
+
+    def loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        """-> (scalar loss, terms). Terms always hold ``loss``, ``nll`` and ``planner_calls``."""
+        self.check_model(model)
+        if batch.agents_future is None:
+            raise ValueError(f"objective {self.name!r} needs a training batch (agents_future)")
+        self.stats["batches"] += 1
+        calls = self.stats["planner_calls"]
+        if not bool(batch.mask.any()):
+            self.stats["empty_batches"] += 1
+            loss, terms = self._empty(model, batch)
+        else:
+            if self._fallback:
+                self.stats["fallback_batches"] += 1
+            loss, terms = self._loss(model, batch)
+        terms["loss"] = float(loss.detach())
+        terms["planner_calls"] = float(self.stats["planner_calls"] - calls)
+        return loss, terms
+
+    # subclasses implement these two
+    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    def _empty(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        return zero_loss(model), {"nll": 0.0}
+
+    # shared pieces
+    def _fall_back(self, estimator: str, why: str) -> None:
+        """Record a fallback estimator and say so once."""
+        self.estimator = estimator
+        self._fallback = True
+        warnings.warn(f"objective {self.name!r}: {why}; using the {estimator.replace('_', '-')} estimator",
+                      RuntimeWarning, stacklevel=3)
+
+    def _count_planner(self, calls: int, rows: int) -> None:
+        self.stats["planner_calls"] += int(calls)
+        self.stats["planner_rows"] += int(rows)
+
+    def _weighted_nll(self, logq: Tensor, w: Tensor, valid: Tensor, options: WeightOptions,
+                      nan: bool = False) -> tuple[Tensor, dict[str, float]]:
+        """``sum w (-log q) / valid count`` with the bad-input rules of the module docstring.
+
+        ``logq, w, valid``: ``[B, N]``; ``nan`` flags non-finite inputs found upstream.
+        Terms: ``nll`` (unweighted mean), ``w_mean``, ``w_max``, ``w_zero_frac`` (raw weights
+        of valid agents, before floor and normalisation).
+        """
+        w = w.detach().to(logq.dtype)
+        finite = torch.isfinite(w)
+        if nan or bool((valid & ~finite).any()):
+            self.stats["nan_batches"] += 1
+        raw = torch.where(valid & finite, w, torch.zeros_like(w))
+        nll = torch.where(valid, -logq, torch.zeros_like(logq))
+        count = valid.sum().clamp_min(1)
+        raw_valid = raw[valid]
+        terms = {
+            "nll": float(nll.detach().sum() / count),
+            "w_mean": float(raw_valid.mean()) if raw_valid.numel() else 0.0,
+            "w_max": float(raw_valid.max()) if raw_valid.numel() else 0.0,
+            "w_zero_frac": float((raw_valid == 0).to(torch.float32).mean()) if raw_valid.numel() else 1.0,
+        }
+        weights = options.apply(raw, valid & finite)  # a NaN agent stays at 0, floor or not
+        positive = weights > 0
+        if not bool(positive.any()):
+            self.stats["zero_weight_batches"] += 1
+            return 0.0 * nll.nan_to_num(0.0, 0.0, 0.0).sum(), terms
+        loss = (weights * torch.where(positive, nll, torch.zeros_like(nll))).sum() / count
+        return loss, terms

@@ -1,0 +1,344 @@
+"""Objectives: contract over every registered objective x built-in planner, estimators, bad inputs, training."""
+
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from capo.batch import SceneBatch
+from capo.data import FrameDataset
+from capo.objectives import BUILTIN, build_objective, register_builtins
+from capo.objectives.gradient import control_gradient
+from capo.predictors.r2p2 import R2P2Predictor
+from capo.registry import OBJECTIVES, UnknownNameError, make_planner
+from capo.train import TrainConfig, train
+from planners.base import PlannerInput
+from scenarios.jaywalk import JaywalkConfig
+
+sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode does not put tests/ on the path
+from test_counterfactual import PLANNER_NAMES, ROAD, make_batch  # noqa: E402  (shared scene builder)
+
+register_builtins()  # until the package metadata lists the capo.objectives entry points
+
+T, P = 8, 3
+SCENARIO = replace(JaywalkConfig(), future_steps=T, past_steps=P)
+SMALL = {"control_error": {"k": 3}, "grad_pred": {"k": 2}, "cf_mean": {"k": 3}, "cf_max": {"k": 3}}
+WEIGHTED = ("grad_pred", "grad_true", "cf_mean", "cf_max", "attention_weight")
+ESTIMATORS = {"nll": {"likelihood"}, "control_error": {"reparameterised", "score_function"},
+              "grad_pred": {"autograd", "adjoint", "finite_difference"},
+              "grad_true": {"autograd", "adjoint", "finite_difference"}, "cf_mean": {"counterfactual"},
+              "cf_max": {"counterfactual"}, "attention": {"likelihood"}, "attention_weight": {"attention"}}
+
+
+def tiny_model(kind: str) -> nn.Module:
+    if kind == "attention":
+        from capo.predictors.attention import AttentionPredictor
+
+        return AttentionPredictor(SCENARIO, seed=0, hidden=8, heads=2, modes=2)
+    return R2P2Predictor(SCENARIO, seed=0, hidden=8)
+
+
+def quiet_objective(name: str, planner, **options) -> object:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # fallback notices, tested separately
+        return build_objective(name, planner, **{**SMALL.get(name, {}), **options})
+
+
+def far_batch() -> SceneBatch:
+    """Every agent far from the ego lane: no planner reacts to any of them."""
+    b = make_batch(b=3, n=3, t=T, p=P)
+    shift = torch.tensor([0.0, 1.0]) * torch.where(b.agents_past[..., :1, 1:] > 1.75, 12.0, -9.0)
+    return replace(b, agents_past=b.agents_past + shift, agents_future=b.agents_future + shift)
+
+
+class GaussianPredictor(nn.Module):
+    """Constant velocity + a learnable offset, independent Gaussian steps of learnable std (reparameterised)."""
+
+    has_likelihood = True
+    name = "gaussian"
+
+    def __init__(self, horizon: int, offset: tuple[float, float] = (0.0, 0.0), std: float = 0.5) -> None:
+        super().__init__()
+        self.horizon = horizon
+        self.offset = nn.Parameter(torch.tensor(offset))
+        self.log_std = nn.Parameter(torch.full((2,), math.log(std)))
+
+    def mean(self, batch: SceneBatch) -> torch.Tensor:
+        past = batch.agents_past
+        vel = (past[:, :, -1] - past[:, :, -2]) / batch.road.dt
+        steps = torch.arange(1, self.horizon + 1, dtype=past.dtype) * batch.road.dt
+        return past[:, :, -1, None] + vel[:, :, None] * steps[:, None] + self.offset  # [B, N, T, 2]
+
+    def sample(self, batch: SceneBatch, k: int) -> torch.Tensor:
+        mu = self.mean(batch)[:, :, None]
+        return mu + self.log_std.exp() * torch.randn(*mu.shape[:2], k, *mu.shape[3:])
+
+    def log_prob_futures(self, batch: SceneBatch, futures: torch.Tensor) -> torch.Tensor:
+        dist = torch.distributions.Normal(self.mean(batch)[:, :, None], self.log_std.exp())
+        lp = dist.log_prob(futures).sum(dim=(-2, -1))
+        return torch.where(batch.mask[:, :, None], lp, torch.zeros_like(lp))
+
+    def log_prob(self, batch: SceneBatch) -> torch.Tensor:
+        return self.log_prob_futures(batch, batch.agents_future[:, :, None])[:, :, 0]
+
+
+# --- contract ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("planner_name", PLANNER_NAMES)
+@pytest.mark.parametrize("name", OBJECTIVES.names())
+def test_contract(name: str, planner_name: str) -> None:
+    torch.manual_seed(0)
+    planner = make_planner(planner_name)
+    objective = quiet_objective(name, planner)
+    model = tiny_model(objective.predictor)
+    batch = make_batch(b=4, n=3, t=T, p=P)
+    loss, terms = objective.loss(model, batch)
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    assert {"loss", "nll", "planner_calls"} <= set(terms) and all(isinstance(v, float) for v in terms.values())
+    assert all(math.isfinite(v) for v in terms.values())
+    if name in WEIGHTED:
+        assert {"w_mean", "w_max", "w_zero_frac"} <= set(terms)
+    if name in ESTIMATORS:
+        assert objective.estimator in ESTIMATORS[name]
+    assert objective.stats["batches"] == 1 and objective.stats["planner_calls"] == terms["planner_calls"]
+    loss.backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    moved = sum(float(g.abs().sum()) for g in grads)
+    if name in WEIGHTED and planner_name != "stopper":  # the stopper's weights may all be zero on 4 scenes
+        assert terms["w_max"] > 0, "the crossing agent should get a weight"
+    if name not in WEIGHTED or terms["w_max"] > 0:
+        assert moved > 0, "no gradient reached the model"
+
+
+def test_estimators_and_fallback_warnings() -> None:
+    idm, stopper = make_planner("idm"), make_planner("stopper")
+    assert build_objective("control_error", idm).estimator == "reparameterised"
+    assert build_objective("grad_true", idm).estimator == "autograd"
+    with pytest.warns(RuntimeWarning, match="score-function"):
+        assert build_objective("control_error", stopper).estimator == "score_function"
+    with pytest.warns(RuntimeWarning, match="finite-difference"):
+        obj = build_objective("grad_pred", stopper)
+    assert obj.estimator == "finite_difference"
+    with pytest.raises(ValueError, match="not differentiable"):
+        build_objective("grad_true", stopper, method="autograd")
+
+
+class _AdjointIDM:
+    """A non-differentiable view of IDM offering ``control_gradient`` (what an OSQP adjoint would give)."""
+
+    differentiable = False
+
+    def __init__(self) -> None:
+        self.inner = make_planner("idm")
+
+    def plan(self, inp: PlannerInput) -> torch.Tensor:
+        with torch.no_grad():
+            return self.inner.plan(inp)
+
+    def control_gradient(self, inp: PlannerInput) -> torch.Tensor:
+        fut = inp.futures.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            (g,) = torch.autograd.grad(self.inner.plan(replace(inp, futures=fut)).sum(), fut)
+        return g
+
+
+def test_adjoint_path_is_used_and_matches_autograd() -> None:
+    batch = make_batch(b=4, n=3, t=T, p=P)
+    with pytest.warns(RuntimeWarning, match="adjoint"):
+        adjoint = build_objective("grad_true", _AdjointIDM())
+    assert adjoint.estimator == "adjoint"
+    model = tiny_model("r2p2")
+    _, a = adjoint.loss(model, batch)
+    _, b = build_objective("grad_true", make_planner("idm")).loss(model, batch)
+    assert a["w_mean"] == pytest.approx(b["w_mean"]) and a["loss"] == pytest.approx(b["loss"])
+
+
+# --- gradient weights: finite differences against autograd --------------------------------------
+
+
+def approaching_batch(gaps: tuple[float, float, float]) -> SceneBatch:
+    """Agent 0 walks towards the ego inside its lane (float64): a unique closest point per scene.
+
+    (A pedestrian crossing at constant x has T tied closest points: autograd puts the whole
+    derivative on one of them, central differences half of it on each, so the L1 norms differ.)
+    """
+    batch = make_batch(b=3, n=3, t=T, p=P)
+    steps = torch.arange(-P + 1, T + 1, dtype=torch.float64) * ROAD.dt
+    start = batch.ego[:, 0].double() + torch.tensor(gaps, dtype=torch.float64)
+    track = torch.stack([start[:, None] - 1.5 * steps, torch.full((3, P + T), ROAD.lane_center, dtype=torch.float64)],
+                        dim=-1)  # [B, P + T, 2]
+    past, fut = batch.agents_past.double().clone(), batch.agents_future.double().clone()
+    past[:, 0], fut[:, 0] = track[:, :P], track[:, P:]
+    return replace(batch, ego=batch.ego.double(), agents_past=past, agents_future=fut)
+
+
+@pytest.mark.parametrize(("planner_name", "method", "gaps"), [("idm", "autograd", (25.0, 30.0, 40.0)),
+                                                               ("mpc", "adjoint", (12.0, 16.0, 20.0))])
+def test_finite_differences_match_exact_gradients(planner_name: str, method: str, gaps: tuple) -> None:
+    if planner_name not in PLANNER_NAMES or (method == "adjoint" and not hasattr(make_planner(planner_name),
+                                                                                   "control_gradient")):
+        pytest.skip(f"{planner_name} has no {method} gradient")
+    batch = approaching_batch(gaps)
+    inp = batch.true_planner_input()
+    planner = make_planner(planner_name)
+    exact, _, _ = control_gradient(planner, inp, method)
+    fd, calls, rows = control_gradient(planner, inp, "finite_difference", fd_step=0.01)
+    assert (exact[:, 0].abs().sum(dim=(-2, -1)) > 0).all()
+    torch.testing.assert_close(fd, exact, atol=1e-4, rtol=1e-3)
+    assert rows <= 3 + 4 * T * int(batch.mask.sum()) and calls >= 1
+    # the objective's default step (5 cm) agrees too
+    model = tiny_model("r2p2")
+    w_exact = quiet_objective("grad_true", planner).loss(model, batch)[1]["w_mean"]
+    w_fd = quiet_objective("grad_true", planner, method="finite_difference").loss(model, batch)[1]["w_mean"]
+    assert w_exact > 0 and w_fd == pytest.approx(w_exact, rel=1e-3)
+
+
+# --- bad inputs ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["cf_max", "cf_mean", "grad_true", "grad_pred"])
+def test_all_zero_weights(name: str) -> None:
+    objective = quiet_objective(name, make_planner("idm"))
+    model = tiny_model("r2p2")
+    loss, terms = objective.loss(model, far_batch())
+    assert float(loss.detach()) == 0.0 and terms["w_max"] == 0.0 and terms["w_zero_frac"] == 1.0
+    assert objective.stats["zero_weight_batches"] == 1 and objective.stats["nan_batches"] == 0
+    loss.backward()
+    assert all(p.grad is not None and (p.grad == 0).all() for p in model.parameters())
+
+
+class _NaNAgent(GaussianPredictor):
+    """Samples of agent 0 in scene 0 are NaN."""
+
+    def sample(self, batch: SceneBatch, k: int) -> torch.Tensor:
+        s = super().sample(batch, k).clone()
+        s[0, 0] = float("nan")
+        return s
+
+
+@pytest.mark.parametrize("name", ["cf_max", "grad_pred", "control_error"])
+def test_nan_samples_are_zero_weight_and_counted(name: str) -> None:
+    objective = quiet_objective(name, make_planner("idm"))
+    loss, terms = objective.loss(_NaNAgent(T), make_batch(b=4, n=3, t=T, p=P))
+    assert torch.isfinite(loss) and objective.stats["nan_batches"] == 1
+    loss.backward()
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_empty_batch(name: str) -> None:
+    objective = quiet_objective(name, make_planner("idm"))
+    model = tiny_model(objective.predictor)
+    batch = make_batch(b=2, n=3, t=T, p=P)
+    loss, terms = objective.loss(model, replace(batch, mask=torch.zeros_like(batch.mask)))
+    assert torch.isfinite(loss) and objective.stats["empty_batches"] == 1 and terms["planner_calls"] == 0
+    loss.backward()
+
+
+def test_wrong_predictor_names_and_options() -> None:
+    idm = make_planner("idm")
+    with pytest.raises(TypeError, match="attention predictor"):
+        build_objective("attention_weight", idm).loss(tiny_model("r2p2"), make_batch(b=2, n=2, t=T, p=P))
+    from capo.predictors.constant_velocity import ConstantVelocityPredictor
+
+    with pytest.raises(TypeError, match="likelihood"):
+        build_objective("cf_max", idm).loss(ConstantVelocityPredictor(SCENARIO), make_batch(b=2, n=2, t=T, p=P))
+    with pytest.raises(UnknownNameError, match="cf_max"):
+        build_objective("cf_maximum", idm)
+    with pytest.raises(TypeError, match="its options: .*normalize"):
+        build_objective("cf_max", idm, K=10)
+
+
+@pytest.mark.parametrize("normalize", ["none", "batch_mean", "sum_to_count"])
+def test_weight_normalisation(normalize: str) -> None:
+    batch = make_batch(b=4, n=3, t=T, p=P)
+    model = tiny_model("r2p2")
+    torch.manual_seed(0)
+    loss, terms = quiet_objective("cf_max", make_planner("idm"), normalize=normalize, floor=0.01).loss(model, batch)
+    assert torch.isfinite(loss) and float(loss.detach()) != 0.0
+    if normalize == "batch_mean":  # the mean weight is 1: with equal NLLs it would be the NLL
+        assert 0.0 < abs(float(loss.detach())) < 50 * abs(terms["nll"])
+
+
+# --- the score-function estimator ---------------------------------------------------------------
+
+
+class _FinalX:
+    """u = the final x of agent 0's (only) future: E|u - uhat| has a closed-form gradient."""
+
+    def __init__(self, differentiable: bool) -> None:
+        self.differentiable = differentiable
+
+    def plan(self, inp: PlannerInput) -> torch.Tensor:
+        return inp.futures[:, 0, 0, -1, 0]
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_control_error_gradient_is_unbiased(differentiable: bool) -> None:
+    """E|m + s Z| with m = 0.3 m, s = 0.5 m: d/dm = 2 Phi(m/s) - 1, d/dlog s = s sqrt(2/pi) exp(-m^2/2s^2)."""
+    t, m, s = 4, 0.3, 0.5
+    batch = make_batch(b=1, n=1, t=t, p=P)
+    model = GaussianPredictor(t, offset=(m, 0.0), std=s)
+    batch = replace(batch, agents_future=(model.mean(batch) - model.offset).detach())  # truth = CV extrapolation
+    torch.manual_seed(0)
+    objective = quiet_objective("control_error", _FinalX(differentiable), k=20000)
+    loss, terms = objective.loss(model, batch)
+    loss.backward()
+    normal = torch.distributions.Normal(0.0, 1.0)
+    d_m = 2 * float(normal.cdf(torch.tensor(m / s))) - 1
+    d_log_s = s * math.sqrt(2 / math.pi) * math.exp(-(m**2) / (2 * s**2))
+    assert terms["control_error"] == pytest.approx(d_log_s + m * d_m, abs=0.02)  # E|m + sZ| itself
+    assert float(model.offset.grad[0]) == pytest.approx(d_m, abs=0.05)
+    assert float(model.log_std.grad[0]) == pytest.approx(d_log_s, abs=0.05)
+    assert objective.estimator == ("reparameterised" if differentiable else "score_function")
+
+
+# --- training ------------------------------------------------------------------------------------
+
+
+def tiny_dataset(frames: int = 12) -> FrameDataset:
+    b = make_batch(b=frames, n=3, t=T, p=P, seed=3)
+    return FrameDataset(ego=b.ego, ego_past=b.ego_past, ego_future=b.ego_future, agents_past=b.agents_past,
+                        agents_future=b.agents_future, mask=b.mask, road=b.road)
+
+
+def test_train_runs_logs_and_is_deterministic() -> None:
+    data = tiny_dataset()
+    cfg = TrainConfig(epochs=2, batch_size=4, holdout=0.25, k=3, seed=5)
+    runs = []
+    for _ in range(2):
+        objective = build_objective("cf_max", make_planner("idm"))
+        result = train(objective, R2P2Predictor(SCENARIO, seed=1, hidden=8), data, cfg)
+        runs.append(result)
+        assert objective.options.k == 3  # TrainConfig.k sets the counterfactual sample count
+    log = runs[0].log
+    assert len(log) == 2 and 0 <= runs[0].best_epoch <= 2
+    row = log[0]
+    assert {"loss", "heldout_loss", "heldout_nll", "w_mean", "planner_calls", "estimator", "wall_time"} <= set(row)
+    assert row["estimator"] == "counterfactual" and row["planner_calls"] > 0 and row["steps"] == 3
+    for a, b in zip(runs[0].model.state_dict().values(), runs[1].model.state_dict().values()):
+        assert torch.equal(a, b)
+    assert [r["loss"] for r in runs[0].log] == [r["loss"] for r in runs[1].log]
+
+
+def test_train_selects_control_error_and_skips_nonfinite_steps() -> None:
+    class _Exploding(GaussianPredictor):
+        def log_prob(self, batch: SceneBatch) -> torch.Tensor:
+            return super().log_prob(batch) * float("nan")
+
+    data = tiny_dataset(8)
+    result = train(build_objective("nll", make_planner("idm")), _Exploding(T), data,
+                   TrainConfig(epochs=1, batch_size=4, holdout=0.25))
+    assert result.log[0]["skipped_steps"] > 0 and result.log[0]["steps"] == 0
+    objective = build_objective("control_error", make_planner("idm"), k=2)
+    result = train(objective, R2P2Predictor(SCENARIO, seed=0, hidden=8), data,
+                   TrainConfig(epochs=1, batch_size=4, holdout=0.25))
+    assert math.isfinite(result.log[0]["heldout_loss"]) and "control_error" in result.log[0]
