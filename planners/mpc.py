@@ -314,9 +314,13 @@ class MPCPlanner:
         idx = np.flatnonzero(ok)
         if idx.size:
             qp = self.qp(horizon, inp.road.dt, inp.road.speed_limit)
-            q, lo, hi = qp.vectors(self.parameters(inp.index(torch.as_tensor(idx))))
-            for j, i in enumerate(idx):
-                out[i] = self._solve(qp, q[j], lo[j], hi[j])[0]
+            # Scenes with identical QP parameters (v0, a_prev, v_ref, D') have one answer: solve each
+            # distinct row once. Counterfactual batches collapse ~25x (most agents change no D').
+            params, inverse = np.unique(self.parameters(inp.index(torch.as_tensor(idx))), axis=0,
+                                        return_inverse=True)
+            q, lo, hi = qp.vectors(params)
+            unique_out = np.array([self._solve(qp, q[j], lo[j], hi[j])[0] for j in range(len(params))])
+            out[idx] = unique_out[inverse.reshape(-1)]
         return torch.as_tensor(out, dtype=inp.futures.dtype)
 
     def control_gradient(self, inp: PlannerInput) -> Tensor:
