@@ -18,8 +18,9 @@ import tempfile
 import time
 
 
-def run(preset: str, extra: list[str], executor: str, workers: int) -> tuple[float, float]:
-    with tempfile.TemporaryDirectory() as out:
+def run(preset: str, extra: list[str], executor: str, workers: int, keep: str | None) -> tuple[float, float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = f"{keep}/{executor}-x{workers}" if keep else tmp
         cmd = [sys.executable, "-m", "capo.cli", "grid", "--preset", preset, "--out", out, "--workers", str(workers),
                "--executor", executor, "--quiet", *extra]
         before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
@@ -34,12 +35,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="quick")
     parser.add_argument("--skip-ray", action="store_true")
+    parser.add_argument("--keep", default=None, help="keep each run's results under this directory")
     parser.add_argument("set", nargs="*")
     args = parser.parse_args()
     configs = [("local", 1), ("local", 2)] + ([] if args.skip_ray else [("ray", 2)])
     results = {}
     for executor, workers in configs:
-        wall, peak = run(args.preset, args.set, executor, workers)
+        wall, peak = run(args.preset, args.set, executor, workers, args.keep)
         results[(executor, workers)] = wall
         print(f"{args.preset:>6} {executor:>5} x{workers}: {wall:8.1f} s wall, peak RSS {peak:7.0f} MiB", flush=True)
     base = results[("local", 1)]

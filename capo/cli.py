@@ -119,7 +119,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from capo.grid import load_grid_config, cell_configs, _train_cell, collect_task
+    from capo.grid import load_grid_config, cell_configs, train_cell, collect_task
     from capo.registry import planner_from_spec
     from capo.store import cell_hash
 
@@ -128,7 +128,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cell = cell_configs(cfg)[0]
     out = Path(args.out)
     collect_task(cell, str(out))
-    model, log, artifacts = _train_cell(cell, out, planner_from_spec(cell["planner_spec"]), cell_hash(cell))
+    model, log, artifacts = train_cell(cell, out, planner_from_spec(cell["planner_spec"]), cell_hash(cell))
     for entry in log:
         print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
     print(f"checkpoint: {artifacts['checkpoint']}")

@@ -258,7 +258,7 @@ def run_cell(cell: dict[str, Any], root: str, threads: int = 0,
             predictor = build_predictor(cell["objective"], test_cfg, seed=cell["seed"])
             k = ev["k_oracle"] if cell["objective"] == "oracle" else ev["k_learned"]
         else:
-            predictor, log, artifacts = _train_cell(cell, Path(root), planner, cell_hash(cell))
+            predictor, log, artifacts = train_cell(cell, Path(root), planner, cell_hash(cell))
             k = ev["k_learned"]
         rows = run_episodes(test_cfg, planner, predictor, seeds, k, on_episode_done=on_episode_done)
         return CellResult(cell, rows, log, artifacts, time.perf_counter() - start)
@@ -266,7 +266,8 @@ def run_cell(cell: dict[str, Any], root: str, threads: int = 0,
         return CellResult(cell, [], [], {}, time.perf_counter() - start, error=traceback.format_exc())
 
 
-def _train_cell(cell: dict[str, Any], root: Path, planner: Any, h: str) -> tuple[Any, list[dict[str, Any]], dict[str, str]]:
+def train_cell(cell: dict[str, Any], root: Path, planner: Any, h: str) -> tuple[Any, list[dict[str, Any]], dict[str, str]]:
+    """Train the cell's predictor on its planner's dataset; returns (model, epoch log, artifact paths)."""
     import torch
 
     from capo.data import FrameDataset

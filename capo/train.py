@@ -1,12 +1,15 @@
 """Training loop: Adam on one objective, early stopping on a held-out split, best state kept.
 
-Model selection: after every epoch the held-out frames are scored with the objective
-itself (``terms[objective.metric_key]``: the loss, or the actual control error for
-``control_error``, whose score-function loss is a surrogate), under ``torch.no_grad``
-and with a fixed RNG seed so every epoch sees the same samples (common random numbers).
-``select_on="nll"`` selects on the held-out NLL instead. Caveat of the default: a
-weighted objective's weights depend on the model's own samples, so its held-out loss
-mixes likelihood and weights; the held-out NLL is logged beside it.
+Model selection (``select_on="auto"``, the default): after every epoch the held-out
+frames are scored under ``torch.no_grad`` with a fixed RNG seed (the same samples every
+epoch). Objectives whose ``metric_key`` names a real quantity (``control_error``: the
+actual control error, not its score-function surrogate) are selected on it; every
+likelihood-type objective, weighted ones included, is selected on the held-out NLL.
+A weighted objective's own loss is no selection criterion: its weights move with the
+model (an untrained flow with wide samples gets large weights and so a very negative
+weighted loss), which made the untrained initial state "win" in the first grids.
+``select_on="objective"`` restores selection on the objective's metric, ``"nll"``
+forces the NLL. The initial state is never kept: at least one epoch is trained.
 
 Determinism: for a given seed on a given machine two runs give identical parameters
 (``torch.manual_seed``, a ``torch.Generator`` for shuffling, a forked RNG for held-out
@@ -50,7 +53,7 @@ class TrainConfig:
     seed: int = 0
     weight_decay: float = 0.0  # Adam L2 coefficient
     max_frames: int | None = None  # [frames] train on a seeded subset of at most this many
-    select_on: Literal["objective", "nll"] = "objective"
+    select_on: Literal["auto", "objective", "nll"] = "auto"
     deterministic: bool = True  # torch.use_deterministic_algorithms while training
 
     def __post_init__(self) -> None:
@@ -58,13 +61,13 @@ class TrainConfig:
             raise ValueError("epochs must be >= 0, batch_size and patience >= 1")
         if not 0.0 < self.holdout < 1.0:
             raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
-        if self.select_on not in ("objective", "nll"):
-            raise ValueError(f"select_on must be 'objective' or 'nll', got {self.select_on!r}")
+        if self.select_on not in ("auto", "objective", "nll"):
+            raise ValueError(f"select_on must be 'auto', 'objective' or 'nll', got {self.select_on!r}")
 
 
 @dataclass
 class TrainResult:
-    """The model with its best held-out state loaded, one log row per epoch, the best epoch (0: initial)."""
+    """The model with its best held-out state loaded, one log row per epoch, the best epoch (>= 1 if trained)."""
 
     model: nn.Module
     log: list[dict[str, Any]] = field(default_factory=list)
@@ -146,13 +149,14 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
         shuffle = torch.Generator().manual_seed(cfg.seed)
         held_seed = cfg.seed + _HELDOUT_SEED_OFFSET
 
+        on_metric = cfg.select_on == "objective" or (cfg.select_on == "auto" and objective.metric_key != "loss")
+
         def score() -> dict[str, float]:
             s = evaluate(objective, model, held, cfg.batch_size, held_seed)
-            s["select"] = s["nll"] if cfg.select_on == "nll" else s["metric"]
+            s["select"] = s["metric"] if on_metric else s["nll"]
             return s
 
-        best = score()["select"]
-        best = best if math.isfinite(best) else math.inf
+        best = math.inf  # the untrained state is never selected
         best_state, best_epoch, stale = copy.deepcopy(model.state_dict()), 0, 0
         log: list[dict[str, Any]] = []
         for epoch in range(1, cfg.epochs + 1):
