@@ -118,9 +118,8 @@ def main() -> None:
                                      ("ego", "agents", "futures", "mask")), batch.road)
                 keys.append(params(inp))
             distinct = np.unique(np.concatenate(keys), axis=0).shape[0]
-            per_row = engine / max(res.unique_rows, 1)
-            print(f"[{name}] distinct planner parameter rows: {distinct} of {len(rows)} -> a de-duplicating "
-                  f"plan_many would need ~{distinct * per_row:.2f} s (ratio ~{loop / (distinct * per_row):.0f}x)")
+            print(f"[{name}] distinct QP parameter rows: {distinct} of {len(rows)} (the MPC solves each distinct "
+                  f"row of a call once; the engine's chunks bound how many repeats one call sees)")
 
 
 if __name__ == "__main__":

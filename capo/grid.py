@@ -19,6 +19,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 BASELINES = ("oracle", "constant_velocity")
+# Every cell and collection runs single-threaded: torch's reductions depend on the thread
+# count, and rows must not depend on the executor or the number of workers.
+CELL_THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -214,7 +217,11 @@ def dataset_path(cell: Mapping[str, Any], root: Path) -> Path:
 
 def collect_task(cell: Mapping[str, Any], root: str) -> str:
     """Collect (or reuse) the dataset of a cell's planner. Returns its path."""
+    import torch
+
     from capo.data import load_or_collect
+
+    torch.set_num_threads(CELL_THREADS)
     from capo.registry import planner_from_spec
     from scenarios.jaywalk import jaywalk_config
 
@@ -233,7 +240,7 @@ class CellResult:
     error: str | None = None
 
 
-def run_cell(cell: dict[str, Any], root: str, threads: int = 0,
+def run_cell(cell: dict[str, Any], root: str, threads: int = CELL_THREADS,
              on_episode_done: Callable[[int], None] | None = None) -> CellResult:
     """Run one cell end to end. Never raises: a failure comes back as ``error``."""
     import torch
@@ -389,7 +396,7 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
         skipped = len(cells) - len(todo) if max_cells is None else sum(h in done for h in hashes)
         failed: list[str] = []
         ex = make_executor(executor, workers, address)
-        threads = 1 if (workers > 1 or executor == "ray") else 0
+        threads = CELL_THREADS
         try:
             with _GridProgress(progress, len(todo), sum(c["eval"]["episodes"] for c in todo), skipped) as bar:
                 # Phase 1: one dataset per planner with trained cells to run.
