@@ -128,8 +128,13 @@ def spawn(geo: RoadGeometry, cfg: PedestrianConfig, noise: Noise) -> PedestrianS
                            timer=zeros.clone())
 
 
+def _length(v: Tensor) -> Tensor:
+    """Euclidean length over the last axis of size 2 (hypot beats ``norm`` on these small shapes)."""
+    return torch.hypot(v[..., 0], v[..., 1])
+
+
 def _unit(v: Tensor, eps: float = 1e-6) -> Tensor:
-    return v / v.norm(dim=-1, keepdim=True).clamp_min(eps)
+    return v / _length(v).clamp_min(eps)[..., None]
 
 
 def _avoidance(pos: Tensor, radius: float, window: int = 3) -> Tensor:
@@ -149,7 +154,7 @@ def _avoidance(pos: Tensor, radius: float, window: int = 3) -> Tensor:
     padded = torch.cat([far, sorted_pos, far], dim=1)  # [E, M + 2w, 2]
     windows = padded.unfold(1, 2 * w + 1, 1)  # [E, M, 2, 2w + 1], a view
     diff = sorted_pos[..., None] - windows  # the centre column is the pedestrian itself: zero
-    dist = diff.norm(dim=2, keepdim=True)
+    dist = torch.hypot(diff[:, :, 0:1], diff[:, :, 1:2])  # [E, M, 1, 2w + 1]
     strength = ((radius - dist) / (radius * dist.clamp_min(1e-6))).clamp_min(0.0) * (dist > 1e-6)
     push_sorted = (strength * diff).sum(dim=-1)
     return torch.empty_like(pos).scatter_(1, order[..., None].expand(-1, -1, 2), push_sorted)
@@ -177,7 +182,7 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     heading = _unit(to_goal)
     normal = torch.stack([-heading[..., 1], heading[..., 0]], dim=-1)
     beta = ((1.0 - commit) * state.beta + sigma * z).clamp(-cfg.max_offset, cfg.max_offset)
-    ahead = to_goal.norm(dim=-1).clamp(max=cfg.lookahead)
+    ahead = _length(to_goal).clamp(max=cfg.lookahead)
     short_goal = state.pos + ahead[..., None] * heading + beta[..., None] * normal
     v_walk = state.speed[..., None] * _unit(short_goal - state.pos)
     v_walk = v_walk + cfg.avoid_gain * _avoidance(state.pos, cfg.avoid_radius)
@@ -185,7 +190,7 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
 
     # Crossing decision: hazard rises with heading to the road and, greatly, near the curb.
     to_road = torch.where(state.side == 0, 1.0, -1.0)  # +y from the right sidewalk, -y from the left
-    cos_road = (v_walk[..., 1] * to_road / v_walk.norm(dim=-1).clamp_min(1e-6)).clamp_min(0.0)
+    cos_road = (v_walk[..., 1] * to_road / _length(v_walk).clamp_min(1e-6)).clamp_min(0.0)
     curb_y = torch.where(state.side == 0, geo.y_curb_right, geo.y_curb_left)
     curb_dist = (state.pos[..., 1] - curb_y).abs()
     hazard = (cfg.cross_rate * propensity * (1.0 + cfg.cross_heading_gain * cos_road)
@@ -235,7 +240,7 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     mode = torch.where(arrived, WALK, mode)
 
     # Long-range goal: redrawn when reached, and on arrival across the road.
-    reached = keep_walking & ((state.goal - pos).norm(dim=-1) < cfg.goal_radius)
+    reached = keep_walking & (_length(state.goal - pos) < cfg.goal_radius)
     new_goal = _sample_goals(geo, side, u[..., 3], u[..., 4])
     redraw = reached | arrived
     goal = torch.where(redraw[..., None], new_goal, state.goal)
