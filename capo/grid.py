@@ -393,10 +393,9 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
         todo = [c for c, h in zip(cells, hashes) if h not in done]
         if max_cells is not None:
             todo = todo[:max_cells]
-        skipped = len(cells) - len(todo) if max_cells is None else sum(h in done for h in hashes)
+        skipped = sum(h in done for h in hashes)
         failed: list[str] = []
         ex = make_executor(executor, workers, address)
-        threads = CELL_THREADS
         try:
             with _GridProgress(progress, len(todo), sum(c["eval"]["episodes"] for c in todo), skipped) as bar:
                 # Phase 1: one dataset per planner with trained cells to run.
@@ -408,8 +407,8 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                 for c in todo:
                     store.mark_running(c)
                 in_process = isinstance(ex, LocalExecutor) and ex.workers == 1
-                args = [(c, str(out), threads, bar.episode if in_process else None) for c in todo] if in_process \
-                    else [(c, str(out), threads) for c in todo]
+                # Episode progress can only be reported from this process.
+                args = [(c, str(out), CELL_THREADS, bar.episode) if in_process else (c, str(out)) for c in todo]
                 for result in ex.map_unordered(run_cell, args):
                     if result.error is None:
                         store.finish(result.config, result.rows, result.train_log, result.artifacts, result.wall_s)

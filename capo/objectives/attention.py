@@ -23,7 +23,6 @@ from __future__ import annotations
 import inspect
 from typing import Any, Callable, ClassVar
 
-import torch
 from torch import Tensor, nn
 
 from capo.batch import SceneBatch
