@@ -1,0 +1,52 @@
+"""The smoke grid reproduces its committed table: a refactor must not change a result.
+
+A change that is meant to move results (a recalibrated scenario, a new default) updates
+``tests/fixtures/smoke_table.json`` on purpose:
+``capo grid --preset smoke --out DIR --workers 1 && cp DIR/table.json tests/fixtures/smoke_table.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from capo.grid import load_grid_config, report_grid, run_grid
+from capo.report import to_json
+
+FIXTURE = Path(__file__).parent / "fixtures" / "smoke_table.json"
+# Fields that measure wall time, not results.
+TIMING_SUFFIXES = ("_ms", "_ms_se", "wall_s")
+
+
+def _strip_timing(node: Any) -> Any:
+    if isinstance(node, dict):
+        return {k: _strip_timing(v) for k, v in node.items() if not k.endswith(TIMING_SUFFIXES)}
+    if isinstance(node, list):
+        return [_strip_timing(v) for v in node]
+    return node
+
+
+def _assert_close(a: Any, b: Any, where: str = "table") -> None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert sorted(a) == sorted(b), f"{where}: keys differ: {sorted(set(a) ^ set(b))}"
+        for k in a:
+            _assert_close(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), f"{where}: lengths {len(a)} != {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a is not None and b is not None and math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9), \
+            f"{where}: {a} != {b}"
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+def test_smoke_grid_reproduces_the_committed_table(tmp_path: Path) -> None:
+    summary = run_grid(load_grid_config("smoke"), tmp_path, workers=1, progress=False)
+    assert not summary.failed, summary.failed
+    table = json.loads(json.dumps(to_json(report_grid(tmp_path, summary.hashes))))
+    expected = json.loads(FIXTURE.read_text())
+    _assert_close(_strip_timing(table), _strip_timing(expected))
