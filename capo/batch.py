@@ -75,5 +75,6 @@ class SceneBatch:
         return replace(self, **out)
 
     def to(self, device: torch.device | str) -> "SceneBatch":
-        out = {f.name: getattr(self, f.name).to(device) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        out = {f.name: getattr(self, f.name).to(device) for f in fields(self)
+               if isinstance(getattr(self, f.name), Tensor)}
         return replace(self, **out)

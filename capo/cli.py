@@ -119,7 +119,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from capo.grid import load_grid_config, cell_configs, train_cell, collect_task
+    from capo.grid import cell_configs, collect_task, load_grid_config, train_cell
     from capo.registry import planner_from_spec
     from capo.store import cell_hash
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import tomllib
 import traceback
 import typing
 from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import tomllib
 
 BASELINES = ("oracle", "constant_velocity")
 # Every cell and collection runs single-threaded: torch's reductions depend on the thread
@@ -273,7 +274,8 @@ def run_cell(cell: dict[str, Any], root: str, threads: int = CELL_THREADS,
         return CellResult(cell, [], [], {}, time.perf_counter() - start, error=traceback.format_exc())
 
 
-def train_cell(cell: dict[str, Any], root: Path, planner: Any, h: str) -> tuple[Any, list[dict[str, Any]], dict[str, str]]:
+def train_cell(cell: dict[str, Any], root: Path, planner: Any,
+               h: str) -> tuple[Any, list[dict[str, Any]], dict[str, str]]:
     """Train the cell's predictor on its planner's dataset; returns (model, epoch log, artifact paths)."""
     import torch
 

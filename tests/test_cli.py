@@ -17,7 +17,7 @@ def test_planners_lists_builtins_with_flag(capsys):
     assert main(["planners"]) == 0
     out = capsys.readouterr().out
     for name, flag in (("idm", "True"), ("stopper", "False"), ("mpc", "False")):
-        line = next(l for l in out.splitlines() if l.startswith(name + " "))
+        line = next(ln for ln in out.splitlines() if ln.startswith(name + " "))
         assert f"differentiable={flag}" in line
 
 

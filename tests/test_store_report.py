@@ -21,8 +21,17 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-from capo.report import (build_report, paired_bootstrap_ci, ranks, to_csv, to_json, to_latex, to_markdown,
-                         to_terminal, write_tables)
+from capo.report import (
+    build_report,
+    paired_bootstrap_ci,
+    ranks,
+    to_csv,
+    to_json,
+    to_latex,
+    to_markdown,
+    to_terminal,
+    write_tables,
+)
 from capo.store import ResultStore, cell_hash
 
 REPO = Path(__file__).resolve().parents[1]
@@ -322,7 +331,7 @@ def test_report_from_store(tmp_path: Path) -> None:
 
 
 def test_plots_written(tmp_path: Path) -> None:
-    from capo.plots import write_plots, wilson_interval
+    from capo.plots import wilson_interval, write_plots
 
     lo, hi = wilson_interval(0, 20)
     assert lo == 0.0 and 0 < hi < 0.2

@@ -37,8 +37,15 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.counterfactual import DEFAULT_CHUNK, plan_in_chunks
-from capo.objectives.base import (Objective, finite_agents, log_prob_of, logged_nll, per_sample_input,
-                                  standing_still, zero_loss)
+from capo.objectives.base import (
+    Objective,
+    finite_agents,
+    log_prob_of,
+    logged_nll,
+    per_sample_input,
+    standing_still,
+    zero_loss,
+)
 
 
 @dataclass(frozen=True)

@@ -139,7 +139,7 @@ def test_no_binding_constraint_gives_zero_gradient() -> None:
     batch = cat([beside, far, behind])
     grad = planner.control_gradient(batch)
     assert grad.shape == batch.futures.shape and torch.equal(grad, torch.zeros_like(grad))
-    for b, s in enumerate([beside, far, behind]):  # the planner agrees: a small move changes nothing
+    for s in [beside, far, behind]:  # the planner agrees: a small move changes nothing
         for index in [(0, 0, 0, 5, 0), (0, 0, 0, T - 1, 0), (0, 0, 0, 12, 1)]:
             assert abs(central_difference(planner, s, index)) < 1e-6
     assert planner.control_gradient(none).shape == (1, 0, 1, T, 2)

@@ -12,9 +12,19 @@ from PIL import Image
 
 from scenarios.jaywalk import JaywalkSim, RoadGeometry, jaywalk_config
 from scenarios.jaywalk.gym_env import ENV_ID, JaywalkEnv, register_envs
-from scenarios.jaywalk.highway import (EGO_COLOR, EGO_LANE_INDEX, ONCOMING_LANE_INDEX, SIDEWALK_LEFT, SIDEWALK_RIGHT,
-                                       JaywalkRenderer, build_road_network, ego_center, from_highway, save_gif,
-                                       to_highway)
+from scenarios.jaywalk.highway import (
+    EGO_COLOR,
+    EGO_LANE_INDEX,
+    ONCOMING_LANE_INDEX,
+    SIDEWALK_LEFT,
+    SIDEWALK_RIGHT,
+    JaywalkRenderer,
+    build_road_network,
+    ego_center,
+    from_highway,
+    save_gif,
+    to_highway,
+)
 
 GEO = RoadGeometry()
 
