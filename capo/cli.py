@@ -1,48 +1,16 @@
-"""The ``capo`` command line: eval, planners, render, collect, train, grid, table, plot."""
+"""The ``capo`` command line: planners, scenarios, eval, render, collect, train, grid, table, plot."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
 from capo.registry import PLANNERS, UnknownNameError
-
-
-def _progress(description: str, total: int, quiet: bool = False) -> Any:
-    """A rich progress bar (a no-op object when quiet)."""
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    if quiet:
-        class _Null:
-            def __enter__(self) -> "_Null":
-                return self
-
-            def __exit__(self, *a: object) -> None:
-                return None
-
-            def advance(self, n: int = 1) -> None:
-                return None
-        return _Null()
-
-    class _Bar:
-        def __enter__(self) -> "_Bar":
-            self.p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                              TimeElapsedColumn(), transient=True, console=Console(stderr=True))
-            self.p.__enter__()
-            self.task = self.p.add_task(description, total=total)
-            return self
-
-        def __exit__(self, *a: object) -> None:
-            self.p.__exit__(*a)
-
-        def advance(self, n: int = 1) -> None:
-            self.p.advance(self.task, n)
-    return _Bar()
 
 
 def cmd_planners(args: argparse.Namespace) -> int:
@@ -62,16 +30,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from capo.evaluate import episode_seeds, run_episodes
     from capo.metrics import summarize
     from capo.predictors.build import build_predictor, default_k
+    from capo.progress import bar
     from capo.registry import make_planner
-    from scenarios.jaywalk import jaywalk_config
+    from capo.scenarios import scenario_config
 
-    cfg = jaywalk_config(args.split)
+    _require_positive(episodes=args.episodes, k=args.k)
+    cfg = scenario_config(args.scenario, args.split)
     planner = make_planner(args.planner)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed)
     k = args.k if args.k is not None else default_k(args.predictor)
     seeds = episode_seeds(args.seed, args.episodes)
-    with _progress(f"eval {args.planner}/{Path(args.predictor).name}", args.episodes, quiet=args.json) as bar:
-        rows = run_episodes(cfg, planner, predictor, seeds, k, on_episode_done=bar.advance)
+    with bar(f"eval {args.planner}/{Path(args.predictor).name}", args.episodes, quiet=args.json) as progress:
+        rows = run_episodes(cfg, planner, predictor, seeds, k, on_episode_done=progress.advancer("main"))
     summary = summarize(rows)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -80,58 +50,117 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _require_positive(**values: int | None) -> None:
+    """A clear error for a count given as 0 or negative (None means "use the default")."""
+    for name, value in values.items():
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+
+
 def format_summary(planner: str, predictor: str, s: dict[str, Any]) -> str:
-    """The paper's columns, one line each."""
-    lines = [f"planner={planner} predictor={predictor} episodes={s['episodes']}",
-             f"  Success Rate   {s['success_rate']:6.1f} %  ± {s['success_rate_se']:.1f}",
-             f"  Collisions     {s['collisions']:6d}    ± {s['collisions_se']:.1f}",
-             f"  Timeouts       {s['timeouts']:6d}",
-             f"  Speed (m/s)    {s['speed']:8.2f}  ± {s['speed_se']:.3f}",
-             f"  Jerk (m/s^3)   {s['jerk']:8.2f}  ± {s['jerk_se']:.3f}",
-             f"  ADE (m)        {s['ade']:8.2f}  ± {s['ade_se']:.3f}",
-             f"  Control Error  {s['control_error']:8.2f}  ± {s['control_error_se']:.3f}",
-             f"  fallbacks: planner {s['planner_fallbacks']}, prediction {s['prediction_fallbacks']}"]
+    """Every metric of :data:`capo.metrics.METRICS`, one line each (± its standard error)."""
+    import math
+
+    from capo.metrics import METRICS
+
+    lines = [f"planner={planner} predictor={predictor} episodes={s['episodes']}"]
+    for m in METRICS:
+        line = f"  {m.label:<22}{m.format(s.get(m.name)):>10}"
+        se = s.get(m.name + "_se") if m.has_se else None
+        if se is not None and math.isfinite(se):
+            line += f"  ± {m.format(se, se=True)}"
+        lines.append(line)
     return "\n".join(lines)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     from capo.render import render_episode
 
+    _require_positive(k=args.k, max_steps=args.max_steps)
     path = render_episode(args.planner, args.predictor, args.seed, Path(args.out), split=args.split, k=args.k,
-                          max_steps=args.max_steps)
+                          max_steps=args.max_steps, scenario=args.scenario)
     print(f"wrote {path}")
     return 0
 
 
-def cmd_collect(args: argparse.Namespace) -> int:
-    from capo.data import CollectConfig, load_or_collect
-    from capo.registry import make_planner
-    from scenarios.jaywalk import jaywalk_config
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from capo.registry import SCENARIOS
+    from capo.scenarios import get_scenario
 
-    cfg = jaywalk_config("train")
-    planner = make_planner(args.planner)
-    ccfg = CollectConfig(episodes=args.episodes, seed=args.seed)
-    with _progress(f"collect {args.planner}", args.episodes) as bar:
-        data, path = load_or_collect(cfg, planner, planner.spec(), ccfg, Path(args.out) / "datasets",
-                                     on_episode_done=bar.advance)
+    for name in SCENARIOS.names():
+        try:
+            scenario = get_scenario(name)
+            env = f"env={scenario.env_id}" if scenario.env_id else "no env"
+            print(f"{name:<16} {env:<22} {scenario.describe()}")
+        except Exception as exc:  # noqa: BLE001 - a broken plugin is listed, not fatal
+            print(f"{name:<16} (failed to load: {exc})")
+    return 0
+
+
+def _single_cell(args: argparse.Namespace) -> Any:
+    """The trained cell (planner, objective, seed) of ``--preset`` with overrides: ``capo train``'s unit of work."""
+    from capo.grid import load_grid_config, make_cell
+
+    cfg = load_grid_config(args.preset, [f"scenario={args.scenario}", f"planners=[\"{args.planner}\"]",
+                                         f"objectives=[\"{args.objective}\"]", *args.set])
+    return make_cell(cfg, args.planner, args.objective, args.seed)
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from capo.data import FrameDataset
+    from capo.grid import collect_task, load_grid_config, make_cell
+    from capo.progress import bar
+
+    _require_positive(episodes=args.episodes)
+    cfg = load_grid_config(args.preset, [f"scenario={args.scenario}", f"planners=[\"{args.planner}\"]", *args.set])
+    overrides = {k: v for k, v in (("episodes", args.episodes), ("seed", args.seed)) if v is not None}
+    cfg = replace(cfg, collect=replace(cfg.collect, **overrides))
+    cell = make_cell(cfg, args.planner, cfg.objectives[0], 0)
+    with bar(f"collect {args.planner}", cell.collect.episodes) as progress:
+        path = collect_task(cell, args.out, on_episode_done=progress.advancer("main"))
+    data = FrameDataset.load(Path(path))
     print(f"{len(data)} frames, {data.mask.shape[1]} agent slots -> {path}")
     return 0
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from capo.grid import cell_configs, collect_task, load_grid_config, train_cell
-    from capo.registry import planner_from_spec
-    from capo.store import cell_hash
+# Columns of `capo train`'s per-epoch lines: (log key, header, format).
+TRAIN_COLUMNS = (("epoch", "epoch", "{:>5d}"), ("loss", "loss", "{:>10.4g}"), ("nll", "nll", "{:>9.4g}"),
+                 ("heldout_loss", "heldout", "{:>9.4g}"), ("heldout_nll", "heldout_nll", "{:>11.4g}"),
+                 ("w_mean", "w_mean", "{:>8.3g}"), ("w_zero_frac", "w_zero", "{:>7.2f}"),
+                 ("steps", "steps", "{:>6d}"), ("skipped_steps", "skipped", "{:>7d}"),
+                 ("planner_calls", "planner_calls", "{:>13d}"), ("wall_time", "wall_s", "{:>7.1f}"))
 
-    cfg = load_grid_config(args.preset, [f"planners=[\"{args.planner}\"]", f"objectives=[\"{args.objective}\"]",
-                                         f"seeds=[{args.seed}]", "baselines=[]", *args.set])
-    cell = cell_configs(cfg)[0]
+
+def format_epoch(row: dict[str, Any], header: bool = False) -> str:
+    """One per-epoch log row as fixed-width columns (a blank where the objective has no such term)."""
+    cells = []
+    for key, title, fmt in TRAIN_COLUMNS:
+        width = len(fmt.format(0 if "d" in fmt else 0.0))
+        if header:
+            cells.append(title.rjust(max(width, len(title))))
+        else:
+            value = row.get(key)
+            text = "" if value is None else fmt.format(int(value) if "d" in fmt else float(value))
+            cells.append(text.rjust(max(width, len(title))))
+    return " ".join(cells)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from capo.grid import collect_task, train_cell
+
+    cell = _single_cell(args)
     out = Path(args.out)
     collect_task(cell, str(out))
-    model, log, artifacts = train_cell(cell, out, planner_from_spec(cell["planner_spec"]), cell_hash(cell))
-    for entry in log:
-        print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
-    print(f"checkpoint: {artifacts['checkpoint']}")
+    print(f"train {cell.label} ({cell.train.epochs} epochs, batch {cell.train.batch_size}, k={cell.train.k})")
+    print(format_epoch({}, header=True))
+    trained = train_cell(cell, out, on_epoch=lambda row: print(format_epoch(row), flush=True))
+    for entry in trained.log:
+        if "note" in entry:
+            print(f"note: {entry['note']}")
+    print(f"estimator: {next((r['estimator'] for r in trained.log if 'estimator' in r), 'n/a')}")
+    print(f"checkpoint: {trained.artifacts['checkpoint']}")
     return 0
 
 
@@ -184,8 +213,10 @@ def _require_store(directory: Path) -> None:
         raise FileNotFoundError(f"{directory} holds no results.sqlite (run `capo grid --out {directory}` first)")
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="test", choices=["train", "test"], help="scenario configuration")
+def _add_common(p: argparse.ArgumentParser, split: bool = True) -> None:
+    if split:
+        p.add_argument("--split", default="test", choices=["train", "test"], help="scenario configuration")
+    p.add_argument("--scenario", default="jaywalk", help="registered scenario (see `capo scenarios`)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -194,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("planners", help="list registered planners")
     p.set_defaults(func=cmd_planners)
+
+    p = sub.add_parser("scenarios", help="list registered scenarios")
+    p.set_defaults(func=cmd_scenarios)
 
     p = sub.add_parser("eval", help="closed-loop evaluation of a planner with a predictor")
     p.add_argument("--planner", required=True)
@@ -217,9 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="record expert frames on the training configuration")
     p.add_argument("--planner", required=True)
-    p.add_argument("--episodes", type=int, default=64)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=None, help="default: the preset's collect.episodes")
+    p.add_argument("--seed", type=int, default=None, help="collection seed (default: the preset's)")
+    p.add_argument("--preset", default="quick", help="preset whose collect options are used")
     p.add_argument("--out", default="capo-results")
+    p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. collect.frame_stride=4")
+    _add_common(p, split=False)
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("train", help="train a predictor against a planner with an objective")
@@ -229,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="quick", help="preset whose collect/train options are used")
     p.add_argument("--out", default="capo-results")
     p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. train.epochs=5")
+    _add_common(p, split=False)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("grid", help="run a planner x objective x seed grid and print the tables")
@@ -255,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("PYTHONWARNINGS", "ignore::UserWarning")
+    logging.basicConfig(level=logging.WARNING, format="capo: %(message)s")
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

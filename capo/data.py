@@ -20,8 +20,8 @@ from torch import Tensor
 from capo.batch import SceneBatch
 from capo.evaluate import road_spec, run_episodes
 from capo.predictors.oracle import OraclePredictor
-from planners.base import RoadSpec
-from scenarios.jaywalk import JaywalkConfig, JaywalkSim
+from planners.base import Planner, RoadSpec
+from scenarios.base import ScenarioConfig, Simulation
 
 FORMAT_VERSION = 1
 FIELDS = ("ego", "ego_past", "ego_future", "agents_past", "agents_future", "mask")
@@ -36,6 +36,11 @@ class CollectConfig:
     oracle_k: int = 5  # [samples] the expert plans on this many oracle samples
     frame_stride: int = 2  # [steps] record every n-th step
     batch_episodes: int = 64  # episodes run in lockstep at once
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "oracle_k", "frame_stride", "batch_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass
@@ -88,12 +93,13 @@ class FrameDataset:
 class _FrameRecorder:
     """Keeps observed agents of every ``stride``-th step; futures are cut from the history at the end."""
 
-    def __init__(self, stride: int) -> None:
+    def __init__(self, cfg: ScenarioConfig, stride: int) -> None:
+        self.cfg = cfg
         self.stride = stride
         self.items: list[tuple[int, Tensor, SceneBatch, Tensor]] = []
         self.frames: list[dict[str, Tensor]] = []
 
-    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None:
+    def record(self, sim: Simulation, idx: Tensor, batch: SceneBatch) -> None:
         if sim.t % self.stride:
             return
         # Observed agents first; the rest is padding we drop.
@@ -101,11 +107,11 @@ class _FrameRecorder:
         width = int(batch.mask.sum(dim=1).max()) if batch.n_agents else 0
         self.items.append((sim.t, idx, batch, order[:, :width]))
 
-    def finish(self, sim: JaywalkSim) -> None:
-        horizon = sim.cfg.future_steps
+    def finish(self, sim: Simulation) -> None:
+        horizon = self.cfg.future_steps
         ego_x = torch.stack(sim.ego_history, dim=1)  # [E, P - 1 + steps + 1]
-        lane_y = sim.geo.ego_lane_center
-        offset = sim.cfg.past_steps - 1  # ego_history index of step 0
+        lane_y = self.cfg.lane_center
+        offset = self.cfg.past_steps - 1  # ego_history index of step 0
         for t, idx, batch, order in self.items:
             # Only frames whose ego future lies inside its episode.
             keep = sim.steps_taken[idx] >= t + horizon
@@ -141,14 +147,14 @@ def _pad_cat(frames: list[dict[str, Tensor]]) -> dict[str, Tensor]:
     return {k: torch.cat(v) for k, v in out.items()}
 
 
-def collect(cfg: JaywalkConfig, planner: Any, collect_cfg: CollectConfig,
+def collect(cfg: ScenarioConfig, planner: Planner, collect_cfg: CollectConfig,
             on_episode_done: Callable[[int], None] | None = None) -> FrameDataset:
     """Roll out ``cfg`` with ``planner`` on oracle predictions and record frames."""
     frames: list[dict[str, Tensor]] = []
     seeds = [10_000_019 * (collect_cfg.seed + 1) + i for i in range(collect_cfg.episodes)]  # never test seeds
     oracle = OraclePredictor(cfg, seed=collect_cfg.seed)
     for start in range(0, len(seeds), collect_cfg.batch_episodes):
-        rec = _FrameRecorder(collect_cfg.frame_stride)
+        rec = _FrameRecorder(cfg, collect_cfg.frame_stride)
         run_episodes(cfg, planner, oracle, seeds[start:start + collect_cfg.batch_episodes], collect_cfg.oracle_k,
                      on_episode_done=on_episode_done, recorder=rec)
         frames.extend(rec.frames)
@@ -158,14 +164,14 @@ def collect(cfg: JaywalkConfig, planner: Any, collect_cfg: CollectConfig,
     return FrameDataset(**arrays, road=road_spec(cfg))
 
 
-def dataset_key(cfg: JaywalkConfig, planner_spec: dict[str, Any], collect_cfg: CollectConfig) -> str:
+def dataset_key(cfg: ScenarioConfig, planner_spec: dict[str, Any], collect_cfg: CollectConfig) -> str:
     """Content key of a dataset: the scenario config, planner spec and collection options."""
     blob = json.dumps({"scenario": asdict(cfg), "planner": planner_spec, "collect": asdict(collect_cfg),
                        "format": FORMAT_VERSION}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def load_or_collect(cfg: JaywalkConfig, planner: Any, planner_spec: dict[str, Any], collect_cfg: CollectConfig,
+def load_or_collect(cfg: ScenarioConfig, planner: Planner, planner_spec: dict[str, Any], collect_cfg: CollectConfig,
                     root: Path, on_episode_done: Callable[[int], None] | None = None) -> tuple[FrameDataset, Path]:
     """The dataset for this key under ``root``, collected first if absent."""
     key = dataset_key(cfg, planner_spec, collect_cfg)

@@ -1,4 +1,4 @@
-"""Render one closed-loop episode to an animated GIF (road, ego, pedestrians, predictions)."""
+"""Render one closed-loop episode to an animated GIF (road, ego, agents, predictions)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import numpy as np
 from torch import Tensor
 
 from capo.batch import SceneBatch
-from capo.evaluate import run_episodes
+from capo.evaluate import episode_seeds, run_episodes
 from capo.predictors.base import Predictor
 from capo.predictors.build import build_predictor, default_k
 from capo.registry import make_planner
-from scenarios.jaywalk import JaywalkSim, jaywalk_config
+from capo.scenarios import DEFAULT_SCENARIO, get_scenario
+from scenarios.base import Simulation, save_gif
 
 
 class _Tape(Predictor):
@@ -30,37 +31,38 @@ class _Tape(Predictor):
 
 
 class _Frames:
+    """Ego state and every agent's position at each step of episode 0."""
+
     def __init__(self) -> None:
         self.states: list[tuple[float, float, np.ndarray, np.ndarray, int]] = []
 
-    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None:
-        self.states.append((float(sim.x[0]), float(sim.v[0]), sim.peds.pos[0].numpy().copy(),
+    def record(self, sim: Simulation, idx: Tensor, batch: SceneBatch) -> None:
+        self.states.append((float(sim.x[0]), float(sim.v[0]), batch.agents_past[0, :, -1].numpy().copy(),
                             batch.mask[0].numpy().copy(), sim.t))
 
-    def finish(self, sim: JaywalkSim) -> None:
-        self.final = (float(sim.x[0]), float(sim.v[0]), sim.peds.pos[0].numpy().copy())
+    def finish(self, sim: Simulation) -> None:
+        agents = sim.observe().agents_past[0, :, -1].numpy().copy()
+        self.final = (float(sim.x[0]), float(sim.v[0]), agents)
 
 
 def render_episode(planner_name: str, predictor_spec: str, seed: int, out: Path, split: str = "test",
-                   k: int | None = None, max_steps: int | None = None) -> Path:
+                   k: int | None = None, max_steps: int | None = None, scenario: str = DEFAULT_SCENARIO) -> Path:
     """Run test episode ``seed`` (episode seed list of ``capo eval --seed seed``, first one) and write a GIF."""
-    from capo.evaluate import episode_seeds
-    from scenarios.jaywalk.highway import JaywalkRenderer, save_gif
-
-    cfg = jaywalk_config(split)
+    world = get_scenario(scenario)
+    cfg = world.config(split)
+    renderer = world.renderer(cfg)
     planner = make_planner(planner_name)
     tape = _Tape(build_predictor(predictor_spec, cfg, seed=seed))
     frames = _Frames()
     rows = run_episodes(cfg, planner, tape, episode_seeds(seed, 1), k or default_k(predictor_spec), recorder=frames)
-    renderer = JaywalkRenderer(cfg.geometry)
     images = []
     steps = frames.states if max_steps is None else frames.states[:max_steps]
-    for (x, v, peds, mask, t), pred in zip(steps, tape.predictions):
-        text = f"{planner_name} / {Path(predictor_spec).name}   t = {t * cfg.geometry.dt:4.1f} s"
-        images.append(renderer.frame(x, v, peds, pred.numpy(), mask, text=text))
-    x, v, peds = frames.final
-    images.append(renderer.frame(x, v, peds, None, None, text=f"outcome: {rows[0]['outcome']}"))
-    return save_gif(images, out, fps=1.0 / cfg.geometry.dt)
+    for (x, v, agents, mask, t), pred in zip(steps, tape.predictions):
+        text = f"{planner_name} / {Path(predictor_spec).name}   t = {t * cfg.dt:4.1f} s"
+        images.append(renderer.frame(x, v, agents, pred.numpy(), mask, text=text))
+    x, v, agents = frames.final
+    images.append(renderer.frame(x, v, agents, None, None, text=f"outcome: {rows[0]['outcome']}"))
+    return save_gif(images, out, fps=1.0 / cfg.dt)
 
 
 __all__ = ["render_episode"]

@@ -52,17 +52,21 @@ class TrainConfig:
     grad_clip: float | None = 1.0  # max global gradient norm; None disables
     seed: int = 0
     weight_decay: float = 0.0  # Adam L2 coefficient
-    max_frames: int | None = None  # [frames] train on a seeded subset of at most this many
+    max_frames: int = 0  # [frames] train on a subset (seeded by ``seed``) of at most this many; 0 = all
     select_on: Literal["auto", "objective", "nll"] = "auto"
     deterministic: bool = True  # torch.use_deterministic_algorithms while training
+    hidden: int = 64  # width of the predictor built for training (capo.grid.cells)
 
     def __post_init__(self) -> None:
-        if self.epochs < 0 or self.batch_size < 1 or self.patience < 1:
-            raise ValueError("epochs must be >= 0, batch_size and patience >= 1")
-        if not 0.0 < self.holdout < 1.0:
-            raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
-        if self.select_on not in ("auto", "objective", "nll"):
-            raise ValueError(f"select_on must be 'auto', 'objective' or 'nll', got {self.select_on!r}")
+        checks = [("epochs", self.epochs >= 0, ">= 0"), ("batch_size", self.batch_size >= 1, ">= 1"),
+                  ("patience", self.patience >= 1, ">= 1"), ("lr", self.lr > 0, "> 0"),
+                  ("holdout", 0.0 < self.holdout < 1.0, "in (0, 1)"),
+                  ("k", self.k is None or self.k >= 1, ">= 1"), ("max_frames", self.max_frames >= 0, ">= 0"),
+                  ("hidden", self.hidden >= 1, ">= 1"),
+                  ("select_on", self.select_on in ("auto", "objective", "nll"), "'auto', 'objective' or 'nll'")]
+        for name, ok, rule in checks:
+            if not ok:
+                raise ValueError(f"{name} must be {rule}, got {getattr(self, name)!r}")
 
 
 @dataclass
@@ -139,7 +143,7 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
     with _determinism(cfg.deterministic):
         torch.manual_seed(cfg.seed)
         data = dataset
-        if cfg.max_frames is not None and len(data) > cfg.max_frames:
+        if cfg.max_frames and len(data) > cfg.max_frames:
             perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(cfg.seed))
             data = data.subset(perm[: cfg.max_frames])
         train_set, held = data.split(cfg.holdout, cfg.seed)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from capo.predictors.base import Predictor
 from capo.registry import PREDICTORS
-from scenarios.jaywalk import JaywalkConfig
+from scenarios.base import ScenarioConfig
 
 # The paper's test-time sample counts: K = 5 for the oracle, K = 1 for learned models.
 DEFAULT_K = {"oracle": 5}
@@ -16,7 +16,7 @@ def is_checkpoint(spec: str) -> bool:
     return spec.endswith(".safetensors")
 
 
-def build_predictor(spec: str, scenario: JaywalkConfig, seed: int = 0) -> Predictor:
+def build_predictor(spec: str, scenario: ScenarioConfig, seed: int = 0) -> Predictor:
     """``spec`` is a registered predictor name or a path to a ``.safetensors`` checkpoint."""
     if is_checkpoint(spec):
         from capo.predictors.checkpoint import load_predictor

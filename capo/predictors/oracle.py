@@ -1,4 +1,4 @@
-"""The oracle distribution: samples the scenario's own pedestrian model (test time only)."""
+"""The oracle distribution: samples the scenario's own agent model (test time only)."""
 
 from __future__ import annotations
 
@@ -9,19 +9,20 @@ from torch import Tensor
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor
-from scenarios.jaywalk import JaywalkConfig, PedestrianState, oracle_sample
+from scenarios.base import ScenarioConfig
+from scenarios.jaywalk import JaywalkConfig
 
 
 class OraclePredictor(Predictor):
-    """K futures per pedestrian from the very pedestrian model that drives the simulation.
+    """K futures per agent from the very model that drives the simulation (``ScenarioConfig.oracle_sample``).
 
-    Needs ``batch.sim_state`` (a :class:`PedestrianState`); its samples come from its
+    Needs ``batch.sim_state`` (the simulation's hidden state); its samples come from its
     own generator, independent of the world's counter-based noise.
     """
 
     name = "oracle"
 
-    def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0) -> None:
+    def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0) -> None:
         self.scenario = scenario or JaywalkConfig()
         super().__init__(horizon=self.scenario.future_steps)
         self.seed = seed
@@ -32,23 +33,9 @@ class OraclePredictor(Predictor):
 
     @torch.no_grad()
     def sample(self, batch: SceneBatch, k: int) -> Tensor:
-        """-> [B, N, K, T, 2]. Only the observed pedestrians are simulated; the others stand still."""
+        """-> [B, N, K, T, 2]. Only the observed agents are simulated; the others stand still."""
         state = batch.sim_state
-        if not isinstance(state, PedestrianState):
+        if state is None:
             raise ValueError("the oracle needs the simulator's pedestrian state (batch.sim_state); "
                              "it can only be used in closed-loop evaluation")
-        b, n = batch.mask.shape
-        out = batch.agents_now[:, :, None, None, :].expand(b, n, k, self.horizon, 2).clone()
-        width = int(batch.mask.sum(dim=1).max()) if n else 0
-        if width == 0:
-            return out
-        # Observed pedestrians first (stable order), then simulate only the first `width` columns.
-        order = torch.sort((~batch.mask).to(torch.int8), dim=1, stable=True).indices[:, :width]  # [B, W]
-        sub = PedestrianState(**{name: t.gather(1, order.view(b, width, *([1] * (t.dim() - 2))).expand(
-            b, width, *t.shape[2:])) for name, t in state.__dict__.items()})
-        futures = oracle_sample(self.scenario, sub, k, self.generator)  # [B, W, K, T, 2]
-        keep = batch.mask.gather(1, order)[:, :, None, None, None]
-        index = order[:, :, None, None, None].expand_as(futures)
-        current = out.gather(1, index)
-        out.scatter_(1, index, torch.where(keep, futures, current))
-        return out
+        return self.scenario.oracle_sample(state, batch.mask, k, self.generator)

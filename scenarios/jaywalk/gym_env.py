@@ -3,12 +3,11 @@
 A thin wrapper over :class:`~scenarios.jaywalk.sim.JaywalkSim` with one episode, so the
 environment and the batched simulation produce identical observations for one seed.
 
-    import scenarios.jaywalk.gym_env            # registers the id
+    import capo                                 # registers every scenario's environments
     env = gymnasium.make("capo/Jaywalk-v0", split="test", render_mode="rgb_array")
 
-gymnasium >= 1.0 no longer loads ``gymnasium.envs`` entry points, so without the import
-use ``gymnasium.make("scenarios.jaywalk.gym_env:capo/Jaywalk-v0")`` (gymnasium imports
-the module named before the colon).
+gymnasium >= 1.0 no longer loads ``gymnasium.envs`` entry points; like highway-env, importing
+the package (``capo``, or this module) registers the id.
 """
 
 from __future__ import annotations
@@ -19,11 +18,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
-from gymnasium.envs.registration import register, registry  # not gym.envs.*: may be mid-import under a plugin loader
 
-from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, JaywalkConfig, JaywalkSim, jaywalk_config
+from ..base import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT
+from .scenario import ENV_ID, JaywalkScenario
+from .sim import JaywalkConfig, JaywalkSim, jaywalk_config
 
-ENV_ID = "capo/Jaywalk-v0"
 _SEED_HIGH = 2**31 - 1  # seeds drawn for reset(seed=None)
 _X_MARGIN = 50.0  # [m] pedestrians chase goals inside [x_min, x_max]; covers offset + avoidance overshoot
 _ACCEL_MARGIN = 1e-3  # [m/s^2] float32 rounding of the realised acceleration (v_new - v) / dt
@@ -107,7 +106,7 @@ class JaywalkEnv(gym.Env):
         x, v = float(obs.ego[0, 0]), float(obs.ego[0, 1])
         text = f"{self.cfg.split}  seed {self.episode_seed}  t = {self.sim.t * self.cfg.geometry.dt:5.1f} s  " \
                f"x = {x:6.1f} m  {OUTCOME_NAMES[int(self.sim.outcome[0])]}"
-        return self._renderer.frame(x, v, obs.pedestrians.pos[0].numpy(), self.predictions, obs.mask[0].numpy(), text)
+        return self._renderer.frame(x, v, obs.state.pos[0].numpy(), self.predictions, obs.mask[0].numpy(), text)
 
     def close(self) -> None:
         self._renderer = None
@@ -132,14 +131,8 @@ class JaywalkEnv(gym.Env):
 
 
 def register_envs() -> None:
-    """Register ``capo/Jaywalk-v0`` with gymnasium; a no-op when already registered.
-
-    Also the ``gymnasium.envs`` entry point of pyproject.toml: gymnasium 0.29 calls it
-    inside ``namespace("capo")`` on import, which leaves the id unchanged.
-    """
-    if ENV_ID in registry:
-        return
-    register(id=ENV_ID, entry_point="scenarios.jaywalk.gym_env:JaywalkEnv")
+    """Register ``capo/Jaywalk-v0`` with gymnasium; a no-op when already registered."""
+    JaywalkScenario().register_envs()
 
 
 register_envs()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import functools
 import os
-from pathlib import Path
 from typing import Sequence
 
 # "offscreen" keeps pygame from opening a window; "dummy" would also work for plain
@@ -247,18 +246,5 @@ class JaywalkRenderer:
         return np.ascontiguousarray(np.moveaxis(data, 0, 1), dtype=np.uint8)
 
 
-def save_gif(frames: list[np.ndarray], path: str | os.PathLike[str], fps: float = 10) -> Path:
-    """Write ``frames`` (each [H, W, 3] uint8) as a looping GIF at ``fps``; returns the path."""
-    from PIL import Image
-
-    if not frames:
-        raise ValueError("save_gif needs at least one frame")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
-    return path
-
-
 __all__ = ["build_road_network", "to_highway", "from_highway", "ego_vehicle_class", "ego_center", "JaywalkRenderer",
-           "save_gif", "ROAD", "SIDEWALK_LEFT", "SIDEWALK_RIGHT", "EGO_LANE_INDEX", "ONCOMING_LANE_INDEX"]
+           "ROAD", "SIDEWALK_LEFT", "SIDEWALK_RIGHT", "EGO_LANE_INDEX", "ONCOMING_LANE_INDEX"]

@@ -17,12 +17,10 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from ..base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, check_split
 from .geometry import RoadGeometry
 from .noise import CounterNoise
 from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spawn, step
-
-RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
-OUTCOME_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 
 
 @dataclass(frozen=True)
@@ -47,28 +45,54 @@ class JaywalkConfig:
     def max_steps(self) -> int:
         return int(round(self.max_time / self.geometry.dt))
 
+    # -- scenarios.base.ScenarioConfig -------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.geometry.dt  # [s]
+
+    @property
+    def lane_center(self) -> float:
+        return self.geometry.ego_lane_center  # [m]
+
+    def simulation(self, seeds: Sequence[int]) -> "JaywalkSim":
+        return JaywalkSim(self, seeds)
+
+    def road(self) -> dict[str, float]:
+        """The planners' view of the geometry (keyword arguments of ``planners.base.RoadSpec``)."""
+        g = self.geometry
+        return {"lane_center": g.ego_lane_center, "ego_length": g.ego_length, "ego_width": g.ego_width,
+                "agent_radius": g.pedestrian_radius, "speed_limit": g.speed_limit, "dt": g.dt}
+
+    def oracle_sample(self, state: PedestrianState, mask: Tensor, k: int, generator: torch.Generator) -> Tensor:
+        """``K`` futures of the observed pedestrians (``mask [B, N]``) from the model itself: [B, N, K, T, 2].
+
+        Only observed pedestrians are simulated (they are packed first, in a stable order);
+        the others stand still at their current position.
+        """
+        b, n = mask.shape
+        out = state.pos[:, :, None, None, :].expand(b, n, k, self.future_steps, 2).clone()
+        width = int(mask.sum(dim=1).max()) if n else 0
+        if width == 0:
+            return out
+        order = torch.sort((~mask).to(torch.int8), dim=1, stable=True).indices[:, :width]  # [B, W]
+        sub = PedestrianState(**{name: t.gather(1, order.view(b, width, *([1] * (t.dim() - 2))).expand(
+            b, width, *t.shape[2:])) for name, t in state.__dict__.items()})
+        futures = oracle_sample(self, sub, k, generator)  # [B, W, K, T, 2]
+        keep = mask.gather(1, order)[:, :, None, None, None]
+        index = order[:, :, None, None, None].expand_as(futures)
+        current = out.gather(1, index)
+        out.scatter_(1, index, torch.where(keep, futures, current))
+        return out
+
 
 def jaywalk_config(split: str = "train", **overrides: object) -> JaywalkConfig:
     """The train or test configuration; the test one raises the crossing hazard."""
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    check_split(split)
     cfg = replace(JaywalkConfig(), **overrides) if overrides else JaywalkConfig()
     if split == "test":
         peds = replace(cfg.pedestrians, cross_rate=cfg.pedestrians.cross_rate * cfg.test_cross_multiplier)
         cfg = replace(cfg, pedestrians=peds, split="test")
     return cfg
-
-
-@dataclass
-class Observation:
-    """What the ego sees at one step. Leading axis ``E`` = episodes."""
-
-    ego: Tensor  # [E, 3] front-bumper x (m), speed (m/s), last acceleration (m/s^2)
-    ego_past: Tensor  # [E, P, 2] ego front-bumper positions, last = current
-    agents_past: Tensor  # [E, M, P, 2] pedestrian positions, last = current
-    mask: Tensor  # [E, M] bool, pedestrian within the observed range
-    pedestrians: PedestrianState  # hidden state, for the oracle only
-    active: Tensor  # [E] bool, episode still running
 
 
 class JaywalkSim:
@@ -115,7 +139,7 @@ class JaywalkSim:
         rel = self.peds.pos[..., 0] - self.x[:, None]
         mask = (rel >= -self.cfg.observe_behind) & (rel <= self.cfg.observe_ahead)
         ego = torch.stack([self.x, self.v, self.a], dim=-1)
-        return Observation(ego=ego, ego_past=ego_past, agents_past=hist, mask=mask, pedestrians=self.peds,
+        return Observation(ego=ego, ego_past=ego_past, agents_past=hist, mask=mask, state=self.peds,
                            active=self.active)
 
     def ego_footprints(self, clearance: float) -> Tensor:

@@ -10,6 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
+from scenarios.base import save_gif
 from scenarios.jaywalk import JaywalkSim, RoadGeometry, jaywalk_config
 from scenarios.jaywalk.gym_env import ENV_ID, JaywalkEnv, register_envs
 from scenarios.jaywalk.highway import (
@@ -22,7 +23,6 @@ from scenarios.jaywalk.highway import (
     build_road_network,
     ego_center,
     from_highway,
-    save_gif,
     to_highway,
 )
 

@@ -1,0 +1,198 @@
+"""Cells and the one pipeline that runs them: collect -> train -> evaluate.
+
+A cell is (scenario, planner, objective or baseline, seed) with the fully resolved
+collect / train / eval configs; it is a frozen dataclass hashed from its canonical JSON.
+``capo grid`` and ``capo train`` / ``capo eval`` go through the same functions here.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+from capo.data import CollectConfig
+from capo.grid.config import EvalConfig, GridConfig
+from capo.train import TrainConfig
+
+# Every cell and collection runs single-threaded: torch's reductions depend on the thread
+# count, and rows must not depend on the executor or the number of workers.
+CELL_THREADS = 1
+log = logging.getLogger("capo")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid cell. ``kind="baseline"`` cells evaluate a registered predictor; ``"trained"`` cells train one."""
+
+    scenario: str
+    planner: str
+    planner_spec_json: str  # the planner's picklable spec() as canonical JSON (rebuilds it in a worker)
+    objective: str  # objective name, or the baseline predictor's name
+    seed: int
+    kind: Literal["baseline", "trained"]
+    eval: EvalConfig
+    collect: CollectConfig | None = None
+    train: TrainConfig | None = None
+
+    @property
+    def planner_spec(self) -> dict[str, Any]:
+        return json.loads(self.planner_spec_json)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form, as stored in the result store (``planner_spec`` decoded)."""
+        out: dict[str, Any] = {"scenario": self.scenario, "planner": self.planner, "planner_spec": self.planner_spec,
+                               "objective": self.objective, "seed": self.seed, "kind": self.kind,
+                               "eval": asdict(self.eval)}
+        if self.kind == "trained":
+            out["collect"], out["train"] = asdict(self.collect), asdict(self.train)
+        return out
+
+    @cached_property
+    def hash(self) -> str:
+        from capo.store import cell_hash
+
+        return cell_hash(self.to_dict())
+
+    @property
+    def label(self) -> str:
+        return f"{self.planner}/{self.objective}/s{self.seed}"
+
+
+def planner_spec_json(name: str) -> str:
+    """The canonical JSON spec of the registered planner ``name`` (its default configuration)."""
+    from capo.registry import make_planner
+
+    return json.dumps(make_planner(name).spec(), sort_keys=True)
+
+
+def make_cell(cfg: GridConfig, planner: str, objective: str, seed: int, spec_json: str | None = None) -> Cell:
+    """The trained cell (planner, objective, seed) of a grid config."""
+    return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json or planner_spec_json(planner),
+                objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=cfg.collect,
+                train=replace(cfg.train, seed=seed))
+
+
+def cell_configs(cfg: GridConfig) -> list[Cell]:
+    """Every cell of the grid: per planner, its baselines (seed-independent) then objectives x seeds."""
+    cells = []
+    for planner in cfg.planners:
+        spec = planner_spec_json(planner)
+        for name in cfg.baselines:
+            cells.append(Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec, objective=name, seed=0,
+                              kind="baseline", eval=cfg.eval))
+        for seed in cfg.seeds:
+            for objective in cfg.objectives:
+                cells.append(make_cell(cfg, planner, objective, seed, spec))
+    return cells
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+def dataset_path(cell: Cell, root: Path) -> Path:
+    """Where the dataset of this cell's planner lives (shared by its objectives)."""
+    from capo.data import dataset_key
+    from capo.scenarios import scenario_config
+
+    key = dataset_key(scenario_config(cell.scenario, "train"), cell.planner_spec, cell.collect)
+    return Path(root) / "datasets" / f"{cell.planner}-{key}.safetensors"
+
+
+def collect_task(cell: Cell, root: str, on_episode_done: Callable[[int], None] | None = None) -> str:
+    """Collect (or reuse) the dataset of a trained cell's planner. Returns its path."""
+    import torch
+
+    from capo.data import load_or_collect
+    from capo.registry import planner_from_spec
+    from capo.scenarios import scenario_config
+
+    torch.set_num_threads(CELL_THREADS)
+    _, path = load_or_collect(scenario_config(cell.scenario, "train"), planner_from_spec(cell.planner_spec),
+                              cell.planner_spec, cell.collect, Path(root) / "datasets",
+                              on_episode_done=on_episode_done)
+    return str(path)
+
+
+@dataclass
+class CellResult:
+    cell: Cell
+    rows: list[dict[str, Any]]
+    train_log: list[dict[str, Any]] = field(default_factory=list)
+    artifacts: dict[str, str] = field(default_factory=dict)
+    wall_s: float = 0.0
+    error: str | None = None
+
+
+@dataclass
+class Trained:
+    """A trained cell's model, its log (notes first, then one row per epoch) and artifact paths."""
+
+    model: Any
+    log: list[dict[str, Any]]
+    artifacts: dict[str, str]
+
+
+def train_cell(cell: Cell, root: Path, planner: Any = None,
+               on_epoch: Callable[[dict[str, Any]], None] | None = None) -> Trained:
+    """Train the cell's predictor on its planner's dataset and save the checkpoint."""
+    from capo.data import FrameDataset
+    from capo.objectives import build_objective
+    from capo.predictors.checkpoint import save_predictor
+    from capo.registry import PREDICTORS, planner_from_spec
+    from capo.scenarios import scenario_config
+    from capo.train import train
+
+    root = Path(root)
+    planner = planner if planner is not None else planner_from_spec(cell.planner_spec)
+    data_path = dataset_path(cell, root)
+    if not data_path.exists():
+        collect_task(cell, str(root))
+    data = FrameDataset.load(data_path)
+    objective = build_objective(cell.objective, planner)
+    notes = [{"note": text} for text in getattr(objective, "notes", [])]
+    model = PREDICTORS.create(objective.predictor, scenario=scenario_config(cell.scenario, "train"), seed=cell.seed,
+                              hidden=cell.train.hidden)
+    result = train(objective, model, data, cell.train, on_epoch=on_epoch)
+    ckpt = root / "checkpoints" / f"{cell.planner}-{cell.objective}-s{cell.seed}-{cell.hash}.safetensors"
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    save_predictor(result.model, ckpt)
+    return Trained(result.model, notes + list(result.log), {"checkpoint": str(ckpt), "dataset": str(data_path)})
+
+
+def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
+             on_episode_done: Callable[[int], None] | None = None) -> CellResult:
+    """Run one cell end to end. Never raises: a failure comes back as ``error``."""
+    import torch
+
+    from capo.evaluate import episode_seeds, run_episodes
+    from capo.predictors.build import build_predictor
+    from capo.registry import planner_from_spec
+    from capo.scenarios import scenario_config
+
+    if threads:
+        torch.set_num_threads(threads)
+    start = time.perf_counter()
+    try:
+        planner = planner_from_spec(cell.planner_spec)
+        test_cfg = scenario_config(cell.scenario, "test")
+        seeds = episode_seeds(cell.eval.seed, cell.eval.episodes)
+        if cell.kind == "baseline":
+            predictor = build_predictor(cell.objective, test_cfg, seed=cell.seed)
+            trained = Trained(predictor, [], {})
+            k = cell.eval.k_for(cell.objective)
+        else:
+            trained = train_cell(cell, Path(root), planner)
+            k = cell.eval.k_learned
+        rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done)
+        return CellResult(cell, rows, trained.log, trained.artifacts, time.perf_counter() - start)
+    except Exception:  # noqa: BLE001 - one failing cell must not end the grid; it is recorded
+        return CellResult(cell, [], wall_s=time.perf_counter() - start, error=traceback.format_exc())
+
+
+__all__ = ["CELL_THREADS", "Cell", "CellResult", "Trained", "make_cell", "cell_configs", "dataset_path",
+           "collect_task", "train_cell", "run_cell", "planner_spec_json"]

@@ -1,0 +1,192 @@
+"""Grid configuration: one frozen dataclass per concern, loaded from a preset TOML plus overrides.
+
+The grid holds the collection, training and evaluation configs themselves
+(:class:`capo.data.CollectConfig`, :class:`capo.train.TrainConfig`, :class:`EvalConfig`);
+nothing is mirrored field by field. A malformed field is a :class:`ConfigError` that names
+it, raised when the grid is loaded, not when a cell fails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import tomllib
+
+from capo.data import CollectConfig
+from capo.train import TrainConfig
+
+BASELINES = ("oracle", "constant_velocity")
+ALL_OBJECTIVES = ("nll", "control_error", "grad_pred", "grad_true", "cf_mean", "cf_max", "attention",
+                  "attention_weight")
+
+
+class ConfigError(ValueError):
+    """A malformed grid config; the message names the field."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop test episodes, common to every cell (common random numbers)."""
+
+    episodes: int = 100  # [episodes] per cell
+    seed: int = 0  # evaluation seed: selects the test-episode seed list
+    k_learned: int = 1  # [samples] per agent for learned predictors at test time (paper: 1 for R2P2)
+    k_oracle: int = 5  # [samples] per agent for the oracle at test time (paper: 5)
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.k_learned < 1 or self.k_oracle < 1:
+            raise ValueError(f"k_learned and k_oracle must be >= 1, got {self.k_learned}, {self.k_oracle}")
+
+    def k_for(self, predictor: str) -> int:
+        """Samples per agent at test time for a baseline name or a learned model."""
+        return self.k_oracle if predictor == "oracle" else self.k_learned
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """A whole grid: scenario x planners x (objectives x seeds + baselines)."""
+
+    name: str = "custom"
+    scenario: str = "jaywalk"
+    planners: tuple[str, ...] = ("idm", "stopper", "mpc")
+    objectives: tuple[str, ...] = ALL_OBJECTIVES
+    baselines: tuple[str, ...] = BASELINES
+    seeds: tuple[int, ...] = (0,)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def validate(self) -> None:
+        """Every plugin name resolves; a bad one is a ``ConfigError`` listing the known names."""
+        from capo.registry import OBJECTIVES, PLANNERS, PREDICTORS, SCENARIOS, UnknownNameError
+
+        checks = [("planners", PLANNERS, self.planners), ("objectives", OBJECTIVES, self.objectives),
+                  ("baselines", PREDICTORS, self.baselines), ("scenario", SCENARIOS, (self.scenario,))]
+        for where, registry, names in checks:
+            for name in names:
+                try:
+                    registry.get(name)
+                except UnknownNameError as exc:
+                    raise ConfigError(f"field {where!r}: {exc}") from None
+        if not self.seeds:
+            raise ConfigError("field 'seeds': at least one training seed is needed")
+        if not self.planners:
+            raise ConfigError("field 'planners': at least one planner is needed")
+
+
+# ----------------------------------------------------------------------------- loading
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the dataclass field type ``tp``; tuples accept lists and scalars."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"field {where!r} must be a table, got {type(value).__name__}")
+        return build(tp, value, where)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in (o for o in options if o is not type(None)):
+            try:
+                return _coerce(value, option, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0])
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise ConfigError(f"field {where!r} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
+        return value
+    if origin is tuple:
+        (inner, _ellipsis) = typing.get_args(tp)
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"field {where!r} must be a list, got {type(value).__name__}")
+        return tuple(_coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value))
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, float, str, bool) and (type(value) is not tp):
+        raise ConfigError(f"field {where!r} must be {tp.__name__}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def build(cls: Any, data: Mapping[str, Any], where: str = "") -> Any:
+    """``cls(**data)`` with every field type-checked; errors name the dotted field."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls) if f.init}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        name = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise ConfigError(f"unknown field {name!r}; known fields of {where or 'the grid'}: "
+                          f"{', '.join(sorted(known))}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:  # the dataclass's own range checks
+        raise ConfigError(f"field {where or 'the grid'!r}: {exc}") from None
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = data
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"field {key!r}: {p!r} is not a table")
+    node[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``a.b=VALUE`` with VALUE a TOML literal (bare words are strings)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like field=value (e.g. eval.episodes=20)")
+    key, raw = text.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word, e.g. planners=idm
+    return key, value
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("capo.presets").iterdir() if p.name.endswith(".toml"))
+
+
+def load_grid_config(preset: str = "quick", overrides: Sequence[str] = ()) -> GridConfig:
+    """A preset name (or a path to a TOML file) plus ``key=value`` overrides, validated."""
+    if preset.endswith(".toml"):
+        path = Path(preset)
+        if not path.exists():
+            raise FileNotFoundError(f"grid config {preset} does not exist")
+        text = path.read_text()
+    else:
+        names = preset_names()
+        if preset not in names:
+            raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(names)}")
+        text = resources.files("capo.presets").joinpath(f"{preset}.toml").read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"preset {preset}: {exc}") from exc
+    for item in overrides:
+        key, value = parse_override(item)
+        _set_dotted(data, key, value)
+    cfg = build(GridConfig, data)
+    cfg.validate()
+    return cfg
+
+
+__all__ = ["BASELINES", "ALL_OBJECTIVES", "ConfigError", "EvalConfig", "GridConfig", "build", "parse_override",
+           "preset_names", "load_grid_config"]
