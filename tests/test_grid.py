@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -38,7 +39,7 @@ def test_overrides_and_errors():
         load_grid_config("smoke", ["eval.episodes=1.5"])
     with pytest.raises(ConfigError, match="unknown preset"):
         load_grid_config("nope")
-    with pytest.raises(KeyError, match="known planners"):
+    with pytest.raises(ConfigError, match="known planners"):
         load_grid_config("smoke", ["planners=[\"warp_drive\"]"])
 
 
@@ -46,8 +47,22 @@ def test_cells_share_episode_seeds_and_hash_uniquely():
     from capo.store import cell_hash
 
     cells = cell_configs(load_grid_config("quick"))
-    assert len({cell_hash(c) for c in cells}) == len(cells) == 3 * (8 + 2)
-    assert len({str(c["eval"]) for c in cells}) == 1  # common random numbers: one test-episode list
+    assert len({c.hash for c in cells}) == len(cells) == 3 * (8 + 2)
+    assert all(c.hash == cell_hash(c.to_dict()) for c in cells)  # the hash is that of the stored JSON
+    assert len({c.eval for c in cells}) == 1  # common random numbers: one test-episode list
+    trained = [c for c in cells if c.kind == "trained"]
+    assert all(c.train.seed == c.seed for c in trained)  # one seed per cell, used by training and subsetting
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cells[0].seed = 3
+
+
+@pytest.mark.parametrize("override, field", [
+    ("train.k=0", "k"), ("train.holdout=1.5", "holdout"), ("eval.episodes=0", "episodes"),
+    ("collect.frame_stride=0", "frame_stride"), ("train.select_on=best", "select_on"), ("scenario=moon", "scenario"),
+    ("train.max_frames=-1", "max_frames")])
+def test_bad_fields_are_rejected_when_the_grid_is_loaded(override, field):
+    with pytest.raises(ConfigError, match=field):
+        load_grid_config("smoke", [override])
 
 
 def _rows(out: Path) -> list[tuple]:
