@@ -41,6 +41,23 @@ def test_eval_text_and_unknown_names(capsys):
     assert "known predictors" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("episodes", ["0", "-1"])
+def test_eval_rejects_a_non_positive_episode_count(capsys, episodes):
+    assert main(["eval", "--planner", "idm", "--predictor", "oracle", "--episodes", episodes]) == 2
+    assert f"--episodes must be >= 1, got {episodes}" in capsys.readouterr().err
+
+
+def test_scenarios_lists_the_builtin(capsys):
+    assert main(["scenarios"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("jaywalk "))
+    assert "capo/Jaywalk-v0" in line
+
+
+def test_unknown_scenario_lists_known_ones(capsys):
+    assert main(["eval", "--scenario", "moon", "--planner", "idm", "--predictor", "oracle", "--episodes", "1"]) == 2
+    assert "known scenarios: jaywalk" in capsys.readouterr().err
+
+
 def test_render_gif(tmp_path):
     from PIL import Image
 
@@ -61,6 +78,8 @@ def test_train_then_eval_checkpoint(tmp_path, capsys):
     assert main(["train", "--planner", "idm", "--objective", "nll", "--seed", "0", "--preset", "smoke",
                  "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
+    header = next(ln for ln in out.splitlines() if ln.split()[:2] == ["epoch", "loss"])
+    assert "stats=" not in out and "heldout_nll" in header  # readable columns, not a raw dict per epoch
     ckpt = out.strip().splitlines()[-1].split("checkpoint: ")[1]
     assert Path(ckpt).exists() and Path(ckpt).with_suffix(".json").exists()
     assert main(["eval", "--planner", "idm", "--predictor", ckpt, "--episodes", "1", "--json"]) == 0
