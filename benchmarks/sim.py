@@ -36,7 +36,8 @@ from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 from scenarios.jaywalk.geometry import RoadGeometry  # noqa: E402
 from scenarios.jaywalk.highway import build_road_network, ego_center, ego_vehicle_class, to_highway  # noqa: E402
 from scenarios.jaywalk.pedestrians import CROSS, PAUSE, WALK, PedestrianConfig  # noqa: E402
-from scenarios.jaywalk.sim import JaywalkConfig, JaywalkSim, jaywalk_config  # noqa: E402
+from scenarios.jaywalk.scenario import JaywalkScenario  # noqa: E402
+from scenarios.jaywalk.sim import JaywalkConfig, JaywalkSim  # noqa: E402
 
 
 class HighwayPedestrian(Vehicle):
@@ -216,7 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    cfg = jaywalk_config(args.split)
+    cfg = JaywalkScenario().config(args.split)
     m = cfg.pedestrians.n_pedestrians
     print(f"jaywalk {args.split}: {m} pedestrians, dt={cfg.geometry.dt}s, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads)")
