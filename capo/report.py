@@ -5,7 +5,8 @@ seeds with :func:`capo.metrics.summarize`, and compares every objective with the
 reference objective (``nll``, the paper's R2P2 Gain_y) on the *same* test episodes:
 episodes are paired by (training seed, episode seed), which the grid's common random
 numbers make identical scenes. For each pair set it reports the difference in
-collision and success rate with a paired bootstrap CI and an exact McNemar test.
+collision and success rate with a paired bootstrap CI and an exact McNemar test
+(:mod:`capo.stats`).
 
 Renderers: :func:`to_markdown`, :func:`to_latex`, :func:`to_csv`, :func:`to_json`,
 :func:`to_terminal` (rich), and :func:`write_tables` for all four files.
@@ -31,9 +32,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import binomtest
 
 from capo.metrics import summarize
+from capo.stats import PairedTest, paired_test
 
 REFERENCE_OBJECTIVE = "nll"
 GROUPS = ("baseline", "reference", "ours", "other")
@@ -123,25 +124,6 @@ class RowSummary:
 
 
 @dataclass(frozen=True)
-class PairedTest:
-    """Objective minus reference on paired episodes, for one binary outcome.
-
-    ``b``: episodes where only the objective had the outcome; ``c``: only the reference.
-    ``p_value``: exact McNemar (two-sided binomial test of b among b + c at 1/2).
-    """
-
-    outcome: str  # "collision" | "success"
-    rate: float  # share of paired episodes, objective
-    reference_rate: float
-    diff: float  # rate - reference_rate
-    ci_low: float  # paired bootstrap percentile interval of diff
-    ci_high: float
-    b: int
-    c: int
-    p_value: float
-
-
-@dataclass(frozen=True)
 class PairedComparison:
     """One objective against the reference objective of the same planner and seeds."""
 
@@ -177,42 +159,6 @@ class Report:
     def objectives(self) -> tuple[str, ...]:
         """Every objective present under any planner, in display order."""
         return tuple(sorted({r.objective for rs in self.rows.values() for r in rs}, key=_order_key))
-
-
-# -- statistics ----------------------------------------------------------------------------
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Exact two-sided McNemar p-value from the discordant counts (1.0 with none)."""
-    return 1.0 if b + c == 0 else float(binomtest(b, b + c, 0.5).pvalue)
-
-
-def paired_bootstrap_ci(x: np.ndarray, y: np.ndarray, resamples: int = 2000, level: float = 0.95,
-                        seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap interval of mean(x - y), resampling pairs with replacement.
-
-    ``x``, ``y``: [n] paired values. A fixed ``seed`` makes the interval reproducible.
-    """
-    d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
-    n = d.size
-    if n == 0:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples)
-    chunk = max(1, 4_000_000 // n)  # bounds the index array to ~32 MB
-    for start in range(0, resamples, chunk):
-        k = min(chunk, resamples - start)
-        means[start:start + k] = d[rng.integers(0, n, size=(k, n))].mean(axis=1)
-    alpha = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
-    return float(lo), float(hi)
-
-
-def _paired_test(outcome: str, x: np.ndarray, y: np.ndarray, resamples: int, level: float, seed: int) -> PairedTest:
-    b, c = int(np.sum(x & ~y)), int(np.sum(~x & y))
-    lo, hi = paired_bootstrap_ci(x, y, resamples, level, seed)
-    rate, ref = float(x.mean()), float(y.mean())
-    return PairedTest(outcome, rate, ref, rate - ref, lo, hi, b, c, mcnemar_exact(b, c))
 
 
 # -- building ------------------------------------------------------------------------------
@@ -286,7 +232,7 @@ def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]
         for outcome in ("collision", "success"):
             x = np.array([mine[k] == outcome for k in keys])
             y = np.array([ref[k] == outcome for k in keys])
-            tests[outcome] = _paired_test(outcome, x, y, resamples, level, seed)
+            tests[outcome] = paired_test(outcome, x, y, resamples, level, seed)
         out.append(PairedComparison(planner, obj, reference, len(keys), tests["collision"], tests["success"]))
     return tuple(out)
 

@@ -23,7 +23,6 @@ from scipy.stats import binomtest
 
 from capo.report import (
     build_report,
-    paired_bootstrap_ci,
     ranks,
     to_csv,
     to_json,
@@ -32,6 +31,7 @@ from capo.report import (
     to_terminal,
     write_tables,
 )
+from capo.stats import paired_bootstrap_ci
 from capo.store import ResultStore, cell_hash
 
 REPO = Path(__file__).resolve().parents[1]
