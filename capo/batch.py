@@ -17,7 +17,9 @@ class SceneBatch:
 
     Positions are in the road frame (x along travel, y left), metres; the last past
     step is the current position. Futures are present for training data and absent
-    at test time; ``sim_state`` carries the scenario's hidden state for the oracle.
+    at test time; ``sim_state`` carries the scenario's hidden state for the oracle;
+    ``noise_seed`` / ``noise_step`` key the predictors' sampling noise at test time
+    (:func:`capo.predictors.base.standard_normal`).
     """
 
     ego: Tensor  # [B, 3] front-bumper x (m), speed (m/s), last acceleration (m/s^2)
@@ -28,6 +30,8 @@ class SceneBatch:
     agents_future: Tensor | None = None  # [B, N, T, 2]
     ego_future: Tensor | None = None  # [B, T, 2]
     sim_state: Any = None
+    noise_seed: Tensor | None = None  # [B] int64 episode seeds: prediction noise is common across cells
+    noise_step: int = 0  # [steps] the closed-loop step the batch was observed at
 
     @property
     def batch_size(self) -> int:

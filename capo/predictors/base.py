@@ -39,6 +39,29 @@ class Predictor(nn.Module):
         return {}
 
 
+_PREDICTION_SALT = 0x5EED_CA90  # keeps prediction noise apart from the world's noise of the same episode
+_PREDICTION_STREAM = 1 << 20  # stream ids far from the world's (a handful of small integers)
+
+
+def standard_normal(batch: SceneBatch, k: int, horizon: int, dtype: torch.dtype = torch.float32) -> Tensor:
+    """Base noise ``[B, N, K, T, 2]`` for a predictor's samples.
+
+    Common random numbers: when the batch carries ``noise_seed`` (closed-loop evaluation),
+    every number is a counter-based hash of (episode seed, step, agent slot, sample, time,
+    coordinate), so two cells on the same test episode draw the same noise and differ only
+    by their models. Otherwise (training) it comes from torch's global RNG.
+    """
+    b, n = batch.mask.shape
+    if batch.noise_seed is None:
+        return torch.randn(b, n, k, horizon, 2, dtype=dtype)
+    from scenarios.noise import CounterNoise, box_muller
+
+    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
+    shape = (n, k, horizon, 2)
+    z = box_muller(noise.uniform(_PREDICTION_STREAM, shape), noise.uniform(_PREDICTION_STREAM + 1, shape))
+    return z.to(dtype)
+
+
 def check_futures(futures: Tensor, batch: SceneBatch) -> tuple[Tensor, Tensor]:
     """Replace NaN/inf futures by the agent standing still.
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..noise import GeneratorNoise, Noise, box_muller
 from .geometry import RoadGeometry
-from .noise import GeneratorNoise, Noise, box_muller
 
 WALK, PAUSE, CROSS = 0, 1, 2
 

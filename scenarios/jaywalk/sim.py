@@ -18,8 +18,8 @@ import torch
 from torch import Tensor
 
 from ..base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, check_split
+from ..noise import CounterNoise
 from .geometry import RoadGeometry
-from .noise import CounterNoise
 from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spawn, step
 
 

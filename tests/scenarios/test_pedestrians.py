@@ -7,7 +7,7 @@ from dataclasses import replace
 import torch
 
 from scenarios.jaywalk import COLLISION, CROSS_MODE, JaywalkSim, PedestrianState, jaywalk_config, sample_futures, step
-from scenarios.jaywalk.noise import CounterNoise, GeneratorNoise
+from scenarios.noise import CounterNoise, GeneratorNoise
 
 CFG = jaywalk_config("train")
 GEO = CFG.geometry

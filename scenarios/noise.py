@@ -1,4 +1,4 @@
-"""Noise sources for the pedestrian model.
+"""Counter-based and generator noise sources shared by scenarios (and by capo for prediction noise).
 
 The simulated world draws its randomness from a *counter-based* generator: every
 number is a hash of (episode seed, step, stream, index). An episode's pedestrians
