@@ -94,19 +94,20 @@ def main() -> None:
         planner.plan(scenes[0])  # build the QP outside the timing
         best = (np.inf, 0.0, 0.0)
         for _ in range(args.repeat):
-            planner.solves, planner.solver_time, planner.iterations = 0, 0.0, 0
+            planner.reset_stats()
             t0 = time.perf_counter()
             u = planner.plan(inp).numpy() if batched else np.array([float(planner.plan(s)[0]) for s in scenes])
             wall = (time.perf_counter() - t0) / args.n
+            stats = planner.stats()
             if wall < best[0]:
-                best = (wall, planner.solver_time / planner.solves, planner.iterations / planner.solves)
+                best = (wall, stats.solver_s / stats.solves, stats.iterations / stats.solves)
         return (u, *best)
 
     rows = []  # (label, wall, OSQP, iterations, fallbacks) per solve
     for label, kw in (("ours (sparse, default), batched plan()", {}), ("ours, condensed form", {"condensed": True})):
         planner = MPCPlanner(**kw)
         u, t, t_o, it = ours(planner, batched=True)
-        rows.append((label, t, t_o, it, planner.fallbacks))
+        rows.append((label, t, t_o, it, planner.stats().internal_fallbacks))
         if not kw:
             u_ours, t_ours, t_osqp = u, t, t_o
             t_one = ours(MPCPlanner(), batched=False)[1]

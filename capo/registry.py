@@ -11,6 +11,8 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from typing import Any, Callable, Generic, TypeVar
 
+from planners.base import Planner, as_planner
+
 T = TypeVar("T")
 
 
@@ -74,7 +76,10 @@ SCENARIOS: Registry[Callable[..., Any]] = Registry("scenario", "capo.scenarios")
 
 
 def register_planner(name: str, cls: Callable[..., Any]) -> Callable[..., Any]:
-    """Register a planner class in-process."""
+    """Register a planner factory in-process: a :class:`planners.base.Planner` subclass, or any
+    callable returning an object with ``differentiable`` and ``plan`` (wrapped by ``make_planner``)."""
+    if not callable(cls):
+        raise TypeError(f"planner {name!r}: expected a class or factory, got {type(cls).__name__}")
     return PLANNERS.register(name, cls)
 
 
@@ -86,11 +91,17 @@ def register_objective(name: str, cls: Callable[..., Any]) -> Callable[..., Any]
     return OBJECTIVES.register(name, cls)
 
 
-def make_planner(name: str, **options: Any) -> Any:
-    """Instantiate a planner by name, or rebuild one from its ``spec()`` dict."""
-    return PLANNERS.create(name, **options)
+def make_planner(name: str, **options: Any) -> Planner:
+    """The planner registered as ``name``, built with ``options``, as a :class:`planners.base.Planner`.
+
+    A plain plugin object is wrapped (:func:`planners.base.as_planner`); a planner without its
+    own ``spec()`` reports ``{"name": name, "config": options}``.
+    """
+    return as_planner(PLANNERS.create(name, **options), name=name, config=options)
 
 
-def planner_from_spec(spec: dict[str, Any]) -> Any:
-    """Rebuild a planner in a worker from a picklable ``{"name", "config"}`` spec."""
-    return PLANNERS.create(spec["name"], **spec.get("config", {}))
+def planner_from_spec(spec: dict[str, Any]) -> Planner:
+    """Rebuild a planner in a worker from a picklable ``{"name", "config"}`` spec (``Planner.spec()``)."""
+    if not isinstance(spec, dict) or "name" not in spec:
+        raise ValueError(f"a planner spec is a dict with 'name' and 'config', got {spec!r}")
+    return make_planner(spec["name"], **spec.get("config", {}))

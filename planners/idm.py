@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from .base import NO_CONFLICT, PlannerInput, closest_conflict
+from .base import NO_CONFLICT, Planner, PlannerInput, closest_conflict
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class IDMConfig:
     lateral_margin: float = 0.3  # [m] extra clearance beside the ego footprint
 
 
-class IDMPlanner:
+class IDMPlanner(Planner):
     """IDM: free-road term towards the speed limit, interaction term to the closest predicted conflict.
 
     ``a = a_max [1 - (v / v0)^delta - (s*(v) / s)^2]``, ``s* = s0 + v T + v^2 / (2 sqrt(a_max b))``,
@@ -41,7 +41,7 @@ class IDMPlanner:
     def spec(self) -> dict[str, Any]:
         return {"name": "idm", "config": asdict(self.config)}
 
-    def plan(self, inp: PlannerInput) -> Tensor:
+    def compute_plan(self, inp: PlannerInput) -> Tensor:
         """inp -> ``[B]`` acceleration (m/s^2), dtype of ``inp.futures``."""
         c = self.config
         dtype = inp.futures.dtype

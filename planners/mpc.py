@@ -4,7 +4,7 @@ The parametric QP is built once per (horizon, dt, speed limit) with CasADi; its 
 ``P``, ``A`` and the CasADi function ``p -> (q, l, u)`` feed one ``osqp.OSQP`` object that is
 set up once and re-solved per scene (``update`` + warm start + polish). Not differentiable in torch;
 ``MPCPlanner.control_gradient`` gives ``d a_0 / d futures`` from the KKT system of the solution's
-active set instead (see there why not from OSQP's own adjoint derivatives).
+active set instead (``docs/planners.md`` says why not from OSQP's own adjoint derivatives).
 """
 
 from __future__ import annotations
@@ -17,11 +17,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .base import NO_CONFLICT, PlannerInput, conflict_gaps
+from .base import NO_CONFLICT, Planner, PlannerInput, PlannerStats, conflict_gaps
 
 OSQP_INF = 1.0e30  # OSQP treats bounds at or beyond this as infinite
 KKT_REG = 1.0e-9  # [-] dual regularisation of the active-set KKT factorisation (then refined away)
 KKT_ACTIVE_TOL = 1.0e-6  # [-] a row with a multiplier counts as active within this (relative) distance
+
+
+@dataclass(frozen=True)
+class MPCStats(PlannerStats):
+    """:class:`PlannerStats` plus OSQP's own share (``solves`` counts scenes sent to OSQP)."""
+
+    solver_s: float = 0.0  # [s] OSQP's run time, all passes
+    iterations: int = 0  # ADMM iterations, all passes
 
 
 @dataclass(frozen=True)
@@ -214,7 +222,7 @@ class _QP:
         self.solver.warm_start(x=self._x0, y=self._y0)
 
 
-class MPCPlanner:
+class MPCPlanner(Planner):
     """Longitudinal MPC: track the speed limit, stay behind every predicted conflict (time-indexed, soft).
 
     State ``(s, v)``: ego front-bumper displacement from now (m) and speed; input ``a_k``; exact
@@ -233,18 +241,19 @@ class MPCPlanner:
     braking at ``b``. Rows with ``D'_t`` = NO_CONFLICT are inactive (infinite bound). Returns ``a_0``.
 
     Solver: the states are kept with dynamics rows (sparse KKT; on the condensed, dense form OSQP
-    needs more iterations and about 3x the time, see ``benchmarks/mpc.py``). Each scene is solved
+    needs more iterations and more time, see ``benchmarks/mpc.py``). Each scene is solved
     at ``eps_abs``/``eps_rel`` and polished; the polished solution is taken when its residuals are
     below ``polish_tol`` (OSQP's own "success" only means it beat the ADMM residuals, which a wrong
     active set can do at a loose tolerance). Otherwise the solve continues from its iterate with
     tolerances ``sqrt(10)`` tighter per pass, polishing after each; the ``eps_refine`` pass is final.
-    A failed solve (not ``solved``, or NaN) returns ``a_min`` and increments ``fallbacks``;
-    ``solves`` counts scenes sent to OSQP, ``solver_time`` sums OSQP's run time (s) and
-    ``iterations`` its ADMM iterations.
+    A failed solve (not ``solved``, or NaN), a non-finite ego state or ``T = 0`` returns ``a_min``,
+    reported as an internal fallback (``plan_report``, ``stats().internal_fallbacks``). Identical
+    QP parameter rows in a batch are solved once. ``stats()`` is an :class:`MPCStats`.
 
     ``control_gradient(inp)`` gives ``d a_0 / d futures`` ``[B, N, K, T, 2]`` from the KKT system of
-    the solution's active set (one solve and one sparse KKT solve per scene); ``gradient_fallbacks``
-    counts the scenes whose gradient is zero because the solve or the sensitivity failed.
+    the solution's active set (one solve and one sparse KKT solve per scene);
+    ``stats().gradient_fallbacks`` counts the scenes whose gradient is zero because the solve or
+    the sensitivity failed.
 
     Example:
         >>> planner = MPCPlanner(w_jerk=0.05)
@@ -252,28 +261,18 @@ class MPCPlanner:
     """
 
     differentiable: ClassVar[bool] = False
+    stats_type: ClassVar[type[PlannerStats]] = MPCStats
 
     def __init__(self, config: MPCConfig | None = None, **overrides: Any) -> None:
         self.config = MPCConfig(**{**asdict(config or MPCConfig()), **overrides})
-        self.solves = 0
-        self.fallbacks = 0
-        self.solver_time = 0.0  # [s]
-        self.iterations = 0  # ADMM iterations, all passes
-        self.gradient_fallbacks = 0  # scenes of control_gradient left at zero (failed solve or KKT)
         self._qps: dict[tuple[int, float, float], _QP] = {}
 
     def spec(self) -> dict[str, Any]:
         return {"name": "mpc", "config": asdict(self.config)}
 
-    def __getstate__(self) -> dict[str, Any]:
-        # CasADi and OSQP objects do not pickle; they are rebuilt lazily from the config
-        keep = ("config", "solves", "fallbacks", "solver_time", "iterations", "gradient_fallbacks")
-        return {k: self.__dict__[k] for k in keep}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.gradient_fallbacks = 0  # absent from states pickled before control_gradient existed
-        self.__dict__.update(state)
-        self._qps = {}
+    def __reduce__(self) -> tuple[Any, ...]:
+        # CasADi and OSQP objects do not pickle: a copy is rebuilt from the config (statistics start at 0)
+        return type(self), (self.config,)
 
     def qp(self, horizon: int, dt: float, speed_limit: float) -> _QP:
         """The cached QP of one (horizon, dt, speed limit), built on first use."""
@@ -300,17 +299,13 @@ class MPCPlanner:
             return torch.cat([head, d], dim=1).cpu().numpy()
 
     @torch.no_grad()
-    def plan(self, inp: PlannerInput) -> Tensor:
+    def compute_plan(self, inp: PlannerInput) -> Tensor:
         """inp -> ``[B]`` acceleration (m/s^2), dtype of ``inp.futures``; a failed solve gives ``a_min``."""
         c = self.config
         b, horizon = inp.batch_size, inp.futures.shape[3]
         out = np.full(b, c.a_min)
-        if b == 0:
-            return torch.as_tensor(out, dtype=inp.futures.dtype)
-        ok = np.isfinite(inp.ego.detach().to(torch.float64).cpu().numpy()).all(axis=1)
-        if horizon == 0:
-            ok[:] = False
-        self.fallbacks += int((~ok).sum())
+        ok = self._solvable(inp)
+        self.record_fallbacks(np.flatnonzero(~ok))
         idx = np.flatnonzero(ok)
         if idx.size:
             qp = self.qp(horizon, inp.road.dt, inp.road.speed_limit)
@@ -318,12 +313,15 @@ class MPCPlanner:
             # distinct row once. Counterfactual batches collapse ~25x (most agents change no D').
             params, inverse = np.unique(self.parameters(inp.index(torch.as_tensor(idx))), axis=0,
                                         return_inverse=True)
+            inverse = inverse.reshape(-1)
             q, lo, hi = qp.vectors(params)
-            unique_out = np.array([self._solve(qp, q[j], lo[j], hi[j])[0] for j in range(len(params))])
-            out[idx] = unique_out[inverse.reshape(-1)]
+            solved = [self._solve(qp, q[j], lo[j], hi[j]) for j in range(len(params))]
+            out[idx] = np.array([a0 for a0, _ in solved])[inverse]
+            failed = np.array([res is None for _, res in solved])
+            self.record_fallbacks(idx[failed[inverse]])
         return torch.as_tensor(out, dtype=inp.futures.dtype)
 
-    def control_gradient(self, inp: PlannerInput) -> Tensor:
+    def compute_control_gradient(self, inp: PlannerInput) -> Tensor:
         """``d a_0 / d futures``: ``[B, N, K, T, 2]``, dtype of ``inp.futures`` (the adjoint of ``plan``).
 
         Each scene is solved as in ``plan`` (counted in ``solves``), then differentiated once:
@@ -341,26 +339,15 @@ class MPCPlanner:
         (e.g. a tie, a static agent whose current position attains every ``D'_t``). The clip of
         ``a_0`` into ``[a_min, a_max]`` is not differentiated (the QP's own bounds keep it inside).
 
-        Why not OSQP's adjoint (``adjoint_derivative_compute(dx=e_0)`` then
-        ``adjoint_derivative_get_vec()``, osqp 1.1.3, no special setup needed): on this QP its
-        linear solve (an embedded, 1e-6-perturbed KKT system with fixed refinement) is not
-        reliable. It agrees with this KKT solve to 1e-6 on most scenes, but is 1 % off on some hard
-        stops and gave 0.53 instead of 4.0 (central differences: 4.0) on one of ~450 random scenes,
-        whatever its scaling or tolerance.
-
         Cost: ``plan`` plus one sparse LU of the active-set KKT system (``n + |active|`` ~ 250 at
         T = 30, ~1 ms) per scene. A scene whose solve fails (see ``plan``), whose ego state is not
-        finite or whose sensitivity fails or is not finite gets a zero gradient and increments
-        ``gradient_fallbacks`` (not ``fallbacks``, which counts ``plan``'s).
+        finite or whose sensitivity fails or is not finite gets a zero gradient, counted in
+        ``gradient_fallbacks`` (not ``internal_fallbacks``, which counts ``plan``'s).
         """
         b, n, k, horizon = inp.futures.shape[:4]
         grad = np.zeros((b, n, k, horizon, 2))
-        if b == 0:
-            return torch.as_tensor(grad, dtype=inp.futures.dtype)
-        ok = np.isfinite(inp.ego.detach().to(torch.float64).cpu().numpy()).all(axis=1)
-        if horizon == 0:
-            ok[:] = False
-        self.gradient_fallbacks += int((~ok).sum())
+        ok = self._solvable(inp)
+        self.record(gradient_fallbacks=int((~ok).sum()))
         idx = np.flatnonzero(ok)
         if idx.size:
             sub = inp.index(torch.as_tensor(idx))
@@ -368,15 +355,20 @@ class MPCPlanner:
             q, lo, hi = qp.vectors(self.parameters(sub))
             src_nk, src_t = self._conflict_sources(sub)  # [b', H]: the point attaining each D'_t
             for j, i in enumerate(idx):
-                _, res = self._solve(qp, q[j], lo[j], hi[j], count_failure=False)
+                _, res = self._solve(qp, q[j], lo[j], hi[j])
                 d_bound = None if res is None else self._bound_sensitivity(qp, res, lo[j], hi[j])
                 if d_bound is None:
-                    self.gradient_fallbacks += 1
+                    self.record(gradient_fallbacks=1)
                     continue
                 use = src_t[j] >= 1  # a D'_t attained by a future point (step 0 = now is no future)
                 flat = grad[i, ..., 0].reshape(n * k, horizon)  # view
                 np.add.at(flat, (src_nk[j, use], src_t[j, use] - 1), d_bound[use])
         return torch.as_tensor(grad, dtype=inp.futures.dtype)
+
+    def _solvable(self, inp: PlannerInput) -> np.ndarray:
+        """``[B]`` bool: the scene can be sent to OSQP (finite ego state, a horizon of at least one step)."""
+        ok = np.isfinite(inp.ego.detach().to(torch.float64).cpu().numpy()).all(axis=1)
+        return ok & (inp.futures.shape[3] > 0)
 
     def _conflict_sources(self, inp: PlannerInput) -> tuple[np.ndarray, np.ndarray]:
         """For each ``D'_t`` (``t = 1..H``): flat agent-sample index and step of the point attaining it.
@@ -415,12 +407,10 @@ class MPCPlanner:
             return None
         return d_bound if np.isfinite(d_bound).all() else None
 
-    def _solve(
-        self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, count_failure: bool = True
-    ) -> tuple[float, Any]:
+    def _solve(self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, Any]:
         """One scene: (first control, OSQP result); a failed solve gives ``(a_min, None)``."""
         c = self.config
-        self.solves += 1
+        self.record(solves=1)
         try:
             if not c.warm_start:
                 qp.reset()
@@ -440,15 +430,12 @@ class MPCPlanner:
                 return min(max(a0, c.a_min), c.a_max), res
         except Exception:  # noqa: BLE001 - a solver error is a failed solve, never an exception
             pass
-        if count_failure:
-            self.fallbacks += 1
         qp.reset()  # a failed iterate must not seed the next scene
         return c.a_min, None
 
     def _pass(self, qp: _QP) -> Any:
         res = qp.solver.solve(raise_error=False)
-        self.solver_time += float(res.info.run_time)
-        self.iterations += int(res.info.iter)
+        self.record(solver_s=float(res.info.run_time), iterations=int(res.info.iter))
         return res
 
     def _polished(self, res: Any) -> bool:

@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from .base import PlannerInput, closest_conflict
+from .base import Planner, PlannerInput, closest_conflict
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class StopperConfig:
     lateral_margin: float = 0.3  # [m] extra clearance beside the ego footprint
 
 
-class StopperPlanner:
+class StopperPlanner(Planner):
     """Cruise / hold / brake by comparing the conflict gap with the braking distance.
 
     With ``d = v^2 / (2 b) + v t_r`` the distance needed to stop:
@@ -43,7 +43,7 @@ class StopperPlanner:
         return {"name": "stopper", "config": asdict(self.config)}
 
     @torch.no_grad()
-    def plan(self, inp: PlannerInput) -> Tensor:
+    def compute_plan(self, inp: PlannerInput) -> Tensor:
         """inp -> ``[B]`` acceleration (m/s^2)."""
         c = self.config
         dtype = inp.futures.dtype

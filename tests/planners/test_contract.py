@@ -1,18 +1,30 @@
-"""Contract tests over every registered planner, plus the IDM analytic case."""
+"""Contract tests over every registered planner (hostile inputs too), the Planner base and plugins, IDM analytics."""
 
 from __future__ import annotations
 
 import math
+import pickle
+from dataclasses import replace
 
 import pytest
 import torch
 
-from capo.registry import PLANNERS, make_planner
-from planners.base import NO_CONFLICT, PlannerInput, RoadSpec, closest_conflict
+from capo.registry import PLANNERS, make_planner, planner_from_spec, register_planner
+from planners.base import (
+    NO_CONFLICT,
+    Planner,
+    PlannerInput,
+    PlannerStats,
+    PluginPlanner,
+    RoadSpec,
+    as_planner,
+    closest_conflict,
+)
 from planners.idm import IDMConfig, IDMPlanner
 
 ROAD = RoadSpec()
 PLANNER_NAMES = PLANNERS.names()
+BOUND = 10.0  # [m/s^2] a control beyond this is no car's
 
 
 def scene(b: int = 6, n: int = 4, k: int = 3, t: int = 30, seed: int = 0) -> PlannerInput:
@@ -73,7 +85,82 @@ def test_shape_dtype_and_finite(planner):
     assert u.shape == (inp.batch_size,)
     assert u.dtype == inp.futures.dtype
     assert torch.isfinite(u).all()
-    assert isinstance(type(planner).differentiable, bool)
+    assert isinstance(planner, Planner) and isinstance(planner.differentiable, bool)
+
+
+def finite_bounded(u: torch.Tensor, b: int) -> bool:
+    return u.shape == (b,) and bool(torch.isfinite(u).all()) and bool((u.abs() <= BOUND).all())
+
+
+def test_hostile_inputs_give_finite_bounded_controls(planner):
+    inp = scene(b=4, n=3, seed=3)
+    empty = planner.plan(inp.index(slice(0, 0)))
+    assert empty.shape == (0,) and empty.dtype == inp.futures.dtype
+    nobody = PlannerInput(inp.ego, inp.agents[:, :0], inp.futures[:, :0], inp.mask[:, :0], ROAD)  # N = 0
+    all_masked = replace(inp, mask=torch.zeros_like(inp.mask))
+    reverse = replace(inp, ego=inp.ego * torch.tensor([1.0, -1.0, 1.0]))  # negative speed
+    f64 = PlannerInput(inp.ego.double(), inp.agents.double(), inp.futures.double(), inp.mask, ROAD)
+    for case in (nobody, all_masked, reverse, f64):
+        assert finite_bounded(planner.plan(case), inp.batch_size)
+    assert planner.plan(f64).dtype == torch.float64
+    torch.testing.assert_close(planner.plan(f64).float(), planner.plan(inp), atol=1e-3, rtol=0)
+    # NaN / inf in masked agents (padding) change nothing
+    mask = inp.mask.clone()
+    mask[:, -1] = False
+    clean = replace(inp, mask=mask)
+    for bad in (math.nan, math.inf, -math.inf):
+        futures, agents = inp.futures.clone(), inp.agents.clone()
+        futures[:, -1], agents[:, -1] = bad, bad
+        dirty = PlannerInput(inp.ego, agents, futures, mask, ROAD)
+        u = planner.plan(dirty)
+        assert finite_bounded(u, inp.batch_size)
+        torch.testing.assert_close(u, planner.plan(clean), atol=1e-5, rtol=0)
+        assert finite_bounded(planner.plan_many(dirty), inp.batch_size)
+
+
+def test_malformed_inputs_raise_a_clear_value_error(planner):
+    inp = scene(b=3, n=2, seed=4)
+    cases = {
+        "ego": replace(inp, ego=inp.ego[:, :2]),  # [B, 2]
+        "agents": replace(inp, agents=inp.agents[:, :, :1]),
+        "futures": replace(inp, futures=inp.futures[:, :, 0]),  # [B, N, T, 2]
+        "mask": replace(inp, mask=inp.mask.float()),  # float mask
+    }
+    cases["mask "] = replace(inp, mask=inp.mask[:, :1])
+    cases["ego "] = replace(inp, ego=inp.ego.long())
+    cases["futures "] = replace(inp, futures=inp.futures[:, :, :0])  # K = 0
+    cases["agents "] = replace(inp, agents=inp.agents[:2])  # B differs
+    for field, case in cases.items():
+        for call in (planner.plan, planner.plan_many, planner.plan_report):
+            with pytest.raises(ValueError, match=field.strip()):
+                call(case)
+    with pytest.raises(ValueError, match="road"):
+        planner.plan(replace(inp, road=None))
+
+
+def test_declared_capabilities_and_stats(planner):
+    inp = scene(b=4, seed=5)
+    planner.reset_stats()
+    u = planner.plan(inp)
+    torch.testing.assert_close(planner.plan_many(inp), u, atol=1e-5, rtol=0)
+    report = planner.plan_report(inp)
+    assert report.fallback.shape == (4,) and report.fallback.dtype == torch.bool
+    planner.plan(inp.index(slice(0, 0)))
+    stats = planner.stats()
+    assert isinstance(stats, PlannerStats) and stats.calls == 4 and stats.problems == 12
+    assert stats.wall_s > 0 and stats.ms_per_call > 0 and stats.internal_fallbacks == int(report.fallback.sum())
+    planner.reset_stats()
+    assert planner.stats().calls == 0
+    spec = pickle.loads(pickle.dumps(planner.spec()))
+    torch.testing.assert_close(planner_from_spec(spec).plan(inp), u, atol=1e-5, rtol=0)
+    k1 = scene(b=3, k=1, seed=6)
+    if planner.has_control_gradient:
+        grad = planner.control_gradient(k1)
+        assert grad.shape == k1.futures.shape and torch.isfinite(grad).all()
+        assert planner.control_gradient(k1.index(slice(0, 0))).shape == (0, *k1.futures.shape[1:])
+    else:
+        with pytest.raises(NotImplementedError, match="control_gradient"):
+            planner.control_gradient(k1)
 
 
 def test_batch_consistency(planner):
@@ -137,3 +224,113 @@ def test_conflict_ignores_agents_beside_or_behind():
     sidewalk = PlannerInput(inp.ego, torch.tensor([[[10.0, -2.0]]]),
                             torch.tensor([[[10.0, -2.0]]])[:, :, None, None].expand(1, 1, 1, 30, 2), inp.mask, ROAD)
     assert float(closest_conflict(sidewalk, 0.3)) == NO_CONFLICT
+
+
+# --- the Planner base and plain plugins --------------------------------------------------------
+
+
+class _Brake:
+    """A plain plugin: the documented minimum (differentiable and plan)."""
+
+    differentiable = False
+
+    def plan(self, inp: PlannerInput) -> torch.Tensor:
+        return torch.full((inp.batch_size,), -1.0)
+
+
+class _Capable(_Brake):
+    """A plain plugin declaring the optional capabilities."""
+
+    def __init__(self, decel: float = 1.0) -> None:
+        self.decel = decel
+        self.many = 0
+
+    def plan(self, inp: PlannerInput) -> torch.Tensor:
+        return torch.full((inp.batch_size,), -self.decel)
+
+    def plan_many(self, inp: PlannerInput) -> torch.Tensor:
+        self.many += 1
+        return self.plan(inp)
+
+    def control_gradient(self, inp: PlannerInput) -> torch.Tensor:
+        return torch.ones_like(inp.futures)
+
+    def spec(self) -> dict:
+        return {"name": "capable", "config": {"decel": self.decel}}
+
+
+def test_plain_plugin_is_wrapped_with_defaults():
+    planner = as_planner(_Brake())
+    assert isinstance(planner, PluginPlanner) and not planner.differentiable and not planner.has_control_gradient
+    inp = scene(b=3)
+    u = planner.plan(inp)
+    assert u.shape == (3,) and u.dtype == inp.futures.dtype  # cast to the futures' dtype
+    assert torch.equal(planner.plan_many(inp), u) and planner.stats().calls == 2
+    with pytest.raises(NotImplementedError, match="no control_gradient"):
+        planner.control_gradient(inp)
+    with pytest.raises(NotImplementedError, match="spec"):
+        planner.spec()
+    assert as_planner(planner) is planner
+    with pytest.raises(TypeError, match="plan"):
+        as_planner(object())
+    with pytest.raises(ValueError, match="ego"):  # validated before the plugin sees it
+        planner.plan(replace(inp, ego=inp.ego[:, :2]))
+
+
+def test_registered_plugin_with_capabilities():
+    register_planner("capable", _Capable)
+    register_planner("brake_plain", _Brake)
+    try:
+        planner = make_planner("capable", decel=2.0)
+        assert isinstance(planner, Planner) and planner.has_control_gradient
+        inp = scene(b=2, k=1)
+        planner.plan_many(inp)
+        assert planner.inner.many == 1 and float(planner.plan(inp)[0]) == -2.0
+        assert torch.equal(planner.control_gradient(inp), torch.ones_like(inp.futures))
+        assert planner.spec() == {"name": "capable", "config": {"decel": 2.0}}
+        plain = make_planner("brake_plain")
+        assert plain.spec() == {"name": "brake_plain", "config": {}}  # recorded by the registry
+        assert float(planner_from_spec(plain.spec()).plan(inp)[0]) == -1.0
+    finally:
+        PLANNERS.unregister("capable")
+        PLANNERS.unregister("brake_plain")
+
+
+class _Failing(Planner):
+    """Answers odd scenes with its own fallback."""
+
+    def compute_plan(self, inp: PlannerInput) -> torch.Tensor:
+        self.record(solves=inp.batch_size)
+        self.record_fallbacks(torch.arange(1, inp.batch_size, 2))
+        return torch.zeros(inp.batch_size)
+
+
+def test_subclass_reports_fallbacks_and_safe_plan_flags_them():
+    from capo.evaluate import safe_plan
+
+    planner = _Failing()
+    inp = scene(b=5)
+    report = planner.plan_report(inp)
+    assert report.fallback.tolist() == [False, True, False, True, False]
+    stats = planner.stats()
+    assert stats.solves == 5 and stats.internal_fallbacks == 2 and stats.calls == 1 and stats.problems == 5
+    with pytest.raises(RuntimeError, match="inside compute_plan"):
+        planner.record_fallbacks([0])
+    with pytest.raises(KeyError, match="no field"):
+        planner.record(iterations=1)
+    safe = safe_plan(planner, inp, (-8.0, 2.0), -8.0)
+    assert safe.fallback.tolist() == [False, True, False, True, False] and torch.equal(safe.control, torch.zeros(5))
+    assert not planner.has_control_gradient
+
+
+def test_mpc_failed_solve_is_reported_per_scene():
+    if "mpc" not in PLANNER_NAMES:
+        pytest.skip("no mpc")
+    planner = make_planner("mpc", max_iter=1, eps_abs=1e-12, eps_rel=1e-12, polish=False)
+    inp = static_agent(40.0, 15.0)
+    stopped = replace(inp, ego=torch.tensor([[0.0, math.nan, 0.0]]))
+    both = PlannerInput(*(torch.cat([getattr(inp, f), getattr(stopped, f)]) for f in ("ego", "agents", "futures",
+                                                                                       "mask")), ROAD)
+    report = planner.plan_report(both)
+    assert report.fallback.tolist() == [True, True] and planner.stats().internal_fallbacks == 2
+    assert planner.stats().solves == 1  # the NaN scene is not sent to OSQP

@@ -165,7 +165,7 @@ def test_first_control_matches_an_independent_qp_solve() -> None:
         slacks.append(slack)
         assert abs(float(planner.plan(s)[0]) - a_ref) < 1e-3
     assert min(slacks) < 1e-6 < max(slacks)  # both met and violated stop rows are covered
-    assert planner.fallbacks == 0
+    assert planner.stats().internal_fallbacks == 0
 
 
 def rollout(planner: MPCPlanner, x_agent: float, v: float, steps: int, y: float = 1.75) -> tuple[list[float], ...]:
@@ -189,7 +189,7 @@ def test_empty_road_accelerates_to_the_speed_limit_and_holds() -> None:
     assert accels[0] > 1.0
     assert max(speeds) <= ROAD.speed_limit + planner.config.speed_tolerance
     assert all(abs(v - ROAD.speed_limit) < 0.02 for v in speeds[60:])
-    assert planner.fallbacks == 0
+    assert planner.stats().internal_fallbacks == 0
 
 
 def test_stops_before_a_static_agent() -> None:
@@ -199,20 +199,20 @@ def test_stops_before_a_static_agent() -> None:
     assert min(gaps) >= 1.0
     assert speeds[-1] < 0.05
     assert all(c.a_min - 1e-9 <= a <= c.a_max + 1e-9 for a in accels)
-    assert planner.fallbacks == 0
+    assert planner.stats().internal_fallbacks == 0
 
 
 def test_failed_solve_falls_back_to_max_braking() -> None:
     planner = MPCPlanner(max_iter=1, eps_abs=1e-12, eps_rel=1e-12, polish=False)
     out = planner.plan(cat([static_agent(40.0, 20.0), static_agent(1e3, 10.0, y=9.0)]))
     assert torch.equal(out, torch.full((2,), planner.config.a_min, dtype=out.dtype))
-    assert planner.fallbacks == 2 and planner.solves == 2
+    assert planner.stats().internal_fallbacks == 2 and planner.stats().solves == 2
 
     planner = MPCPlanner()
     bad = static_agent(40.0, math.nan)
     healthy = static_agent(1e3, 20.0, y=9.0)
     out = planner.plan(cat([bad, healthy]))
-    assert float(out[0]) == planner.config.a_min and planner.fallbacks == 1
+    assert float(out[0]) == planner.config.a_min and planner.stats().internal_fallbacks == 1
     assert abs(float(out[1]) - float(MPCPlanner().plan(healthy)[0])) < 1e-6  # the healthy scene is unaffected
 
 
@@ -258,7 +258,7 @@ def test_horizons_out_of_bounds_history_no_agents_and_dtype() -> None:
     f32 = static_agent(30.0, 15.0)
     f32 = PlannerInput(f32.ego.float(), f32.agents.float(), f32.futures.float(), f32.mask, ROAD)
     assert planner.plan(f32).dtype == torch.float32
-    assert planner.fallbacks == 0 and not MPCPlanner.differentiable
+    assert planner.stats().internal_fallbacks == 0 and not MPCPlanner.differentiable
 
 
 def test_condensed_form_agrees() -> None:

@@ -1,4 +1,4 @@
-"""MPC ``control_gradient`` (OSQP adjoint): against central differences of ``plan``, zeros, shapes, fallbacks."""
+"""MPC ``control_gradient`` (active-set KKT sensitivity): against central differences of ``plan``, zeros, fallbacks."""
 
 from __future__ import annotations
 
@@ -97,7 +97,7 @@ def test_adjoint_matches_central_differences_on_active_stop_rows() -> None:
     scenes = [batch.index(slice(b, b + 1)) for b in range(batch.batch_size)]
     planner = MPCPlanner()
     grad = planner.control_gradient(batch)
-    assert planner.solves == len(scenes) and planner.gradient_fallbacks == 0
+    assert planner.stats().solves == len(scenes) and planner.stats().gradient_fallbacks == 0
     rng = np.random.default_rng(1)
     most = 0
     for b, s in enumerate(scenes):
@@ -111,7 +111,7 @@ def test_adjoint_matches_central_differences_on_active_stop_rows() -> None:
             fd = central_difference(planner, s, index)
             assert abs(fd - float(g[index])) <= 1e-3 + 1e-2 * abs(fd), (b, index, fd, float(g[index]))
     assert most >= 3  # the chaining through several rows is exercised
-    assert planner.fallbacks == 0 and planner.gradient_fallbacks == 0
+    assert planner.stats().internal_fallbacks == 0 and planner.stats().gradient_fallbacks == 0
 
 
 def test_matches_central_differences_where_osqp_adjoint_does_not() -> None:
@@ -143,7 +143,7 @@ def test_no_binding_constraint_gives_zero_gradient() -> None:
         for index in [(0, 0, 0, 5, 0), (0, 0, 0, T - 1, 0), (0, 0, 0, 12, 1)]:
             assert abs(central_difference(planner, s, index)) < 1e-6
     assert planner.control_gradient(none).shape == (1, 0, 1, T, 2)
-    assert planner.gradient_fallbacks == 0
+    assert planner.stats().gradient_fallbacks == 0
 
 
 def test_masked_and_non_conflicting_agents_get_zero_gradient() -> None:
@@ -176,20 +176,22 @@ def test_shape_dtype_fallbacks_and_batching() -> None:
     accel = plain.plan(batch)
     plain.control_gradient(batch)
     assert torch.equal(plain.plan(batch), accel)  # plan is unchanged by gradient calls
-    assert plain.solves == 3 * len(scenes) and plain.fallbacks == 0 and plain.gradient_fallbacks == 0
+    stats = plain.stats()
+    assert stats.solves == 3 * len(scenes) and stats.internal_fallbacks == 0 and stats.gradient_fallbacks == 0
 
     assert planner.control_gradient(batch.index(slice(0, 0))).shape == (0, *batch.futures.shape[1:])
     bad = PlannerInput(batch.ego.clone(), batch.agents, batch.futures, batch.mask, ROAD)
     bad.ego[1, 1] = math.nan
-    before = planner.gradient_fallbacks
+    before = planner.stats().gradient_fallbacks
     g = planner.control_gradient(bad)
-    assert planner.gradient_fallbacks == before + 1 and torch.equal(g[1], torch.zeros_like(g[1]))
+    assert planner.stats().gradient_fallbacks == before + 1 and torch.equal(g[1], torch.zeros_like(g[1]))
     torch.testing.assert_close(g[[0, 2, 3, 4, 5]], grad[[0, 2, 3, 4, 5]], atol=1e-7, rtol=1e-6)
     assert not torch.isnan(g).any()
 
     failing = MPCPlanner(max_iter=1, eps_abs=1e-12, eps_rel=1e-12, polish=False)  # every solve fails
     g = failing.control_gradient(batch)
     assert torch.equal(g, torch.zeros_like(g))
-    assert failing.gradient_fallbacks == len(scenes) and failing.solves == len(scenes) and failing.fallbacks == 0
-    clone = pickle.loads(pickle.dumps(failing))
-    assert clone.gradient_fallbacks == len(scenes)
+    stats = failing.stats()
+    assert stats.gradient_fallbacks == len(scenes) and stats.solves == len(scenes) and stats.internal_fallbacks == 0
+    clone = pickle.loads(pickle.dumps(failing))  # rebuilt from its config: statistics start at 0
+    assert clone.config == failing.config and clone.stats().gradient_fallbacks == 0
