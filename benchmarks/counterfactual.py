@@ -10,9 +10,9 @@ them trivially. The plain loop calls ``planner.plan`` on one scene per counterfa
 extrapolated to all rows (printed as "extrapolated"). Its controls are checked against
 the engine's on the rows it ran.
 
-For planners with a ``parameters(inp)`` method (the MPC's QP parameters) it also counts
-the distinct parameter rows: what a planner-side ``plan_many`` that de-duplicates its own
-problems would have to solve.
+For the MPC it also counts the distinct QP parameter rows (``MPCPlanner.parameters``): what
+a planner-side ``plan_many`` that de-duplicates its own problems would have to solve. Each
+planner's own statistics (``Planner.stats``) of the engine run are printed too.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from capo.predictors.constant_velocity import ConstantVelocityPredictor  # noqa:
 from capo.registry import make_planner  # noqa: E402
 from planners.base import PlannerInput  # noqa: E402
 from planners.idm import IDMPlanner  # noqa: E402
+from planners.mpc import MPCPlanner  # noqa: E402
 from scenarios.jaywalk import JaywalkConfig  # noqa: E402
 
 
@@ -86,9 +87,11 @@ def main() -> None:
     for name in args.planners.split(","):
         planner = make_planner(name)
         planner.plan(row_input(batch, 0, 0, None))  # build solvers outside the timings
+        planner.reset_stats()
         t0 = time.perf_counter()
         res = counterfactual_controls(planner, batch, samples)
         engine = time.perf_counter() - t0
+        stats = planner.stats()
 
         full = name == "idm" or len(rows) <= args.loop_rows
         pick = range(len(rows)) if full else np.random.default_rng(args.seed).choice(len(rows), args.loop_rows,
@@ -108,15 +111,16 @@ def main() -> None:
               f"{res.total_rows} rows)")
         print(f"[{name}] loop   {loop:8.3f} s  ({how}; {1e3 * loop / len(rows):.3f} ms per call)")
         print(f"[{name}] ratio  {loop / engine:8.1f}x   max |u_loop - u_engine| = {err:.2e} m/s^2")
-        params = getattr(planner, "parameters", None)
-        if callable(params):
+        print(f"[{name}] planner: {stats.calls} calls, {stats.problems} problems, {stats.solves} solves, "
+              f"{stats.internal_fallbacks} fallbacks, {stats.ms_per_call:.1f} ms per call")
+        if isinstance(planner, MPCPlanner):
             keys = []
             for start in range(0, len(rows), 4096):
                 chunk = [row_input(batch, b, n, None if n < 0 else samples[b, n, k])
                          for b, n, k in rows[start:start + 4096]]
                 inp = PlannerInput(*(torch.cat([getattr(c, f) for c in chunk]) for f in
                                      ("ego", "agents", "futures", "mask")), batch.road)
-                keys.append(params(inp))
+                keys.append(planner.parameters(inp))
             distinct = np.unique(np.concatenate(keys), axis=0).shape[0]
             print(f"[{name}] distinct QP parameter rows: {distinct} of {len(rows)} (the MPC solves each distinct "
                   f"row of a call once; the engine's chunks bound how many repeats one call sees)")

@@ -7,8 +7,8 @@ Paper eqs. (whatif-upred)-(whatif-weight), Section IV-C:
     \hat u_{nk} = \pi(\{\hat y^k_n\} \cup y \setminus \{y_n\}), \qquad
     w_n = \max_k |u - \hat u_{nk}| \;\text{(cf\_max; cf\_mean takes the mean over } k).
 
-The planner is a black box: the engine only ever calls ``plan`` (or the planner's
-optional fast path ``plan_many``, same signature) on ``PlannerInput`` with ``K = 1``.
+The planner is a black box: the engine only ever calls ``Planner.plan_many`` (the
+planner's fast path, ``plan`` by default) on ``PlannerInput`` with ``K = 1``.
 Speed comes from
 
 - one big set of rows (a row = one planning problem: a scene's base futures with at most
@@ -34,13 +34,13 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Literal
+from typing import Callable, Literal
 
 import torch
 from torch import Tensor
 
 from capo.batch import SceneBatch
-from planners.base import PlannerInput
+from planners.base import Planner, PlannerInput, as_planner
 
 Reduce = Literal["max", "mean"]
 
@@ -61,9 +61,8 @@ class CounterfactualResult:
     u_cf: Tensor  # [B, N, K] m/s^2, plan with agent n's future := replacement k
     evaluated: Tensor  # [B, N] bool, agent n got counterfactual rows
     nonfinite: Tensor  # [B, N] bool, valid agent skipped because a replacement was NaN/inf
-    planner_calls: int  # plan()/plan_many() invocations
-    planner_rows: int  # scenes sent to the planner (= unique_rows)
-    unique_rows: int  # distinct planning problems after de-duplication
+    planner_calls: int  # plan_many() invocations
+    unique_rows: int  # distinct planning problems after de-duplication = scenes sent to the planner
     total_rows: int  # rows before de-duplication: B + K * evaluated.sum()
 
     def validate(self) -> None:
@@ -93,23 +92,19 @@ class CounterfactualResult:
         return torch.where(self.evaluated, w, torch.zeros_like(w))
 
 
-def plan_in_chunks(planner: Any, make_input: Callable[[Tensor], PlannerInput], rows: int,
+def plan_in_chunks(planner: Planner, make_input: Callable[[Tensor], PlannerInput], rows: int,
                    chunk_size: int) -> tuple[Tensor, int]:
-    """Plan ``rows`` problems, ``chunk_size`` at a time: ``make_input(idx [C])`` builds a chunk.
+    """Plan ``rows`` problems with ``planner.plan_many``, ``chunk_size`` at a time; ``make_input(idx)`` builds one.
 
-    Uses ``planner.plan_many`` when the planner offers it, else ``planner.plan``.
     Returns (controls [rows] detached, number of planner calls).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    call = getattr(planner, "plan_many", None) or planner.plan
+    planner = as_planner(planner)
     outs, calls = [], 0
     for start in range(0, rows, chunk_size):
         idx = torch.arange(start, min(rows, start + chunk_size))
-        out = call(make_input(idx)).detach().reshape(-1)
-        if out.shape[0] != idx.shape[0]:
-            raise ValueError(f"planner returned {out.shape[0]} controls for {idx.shape[0]} scenes")
-        outs.append(out)
+        outs.append(planner.plan_many(make_input(idx)).detach())  # [C]: Planner checks the shape
         calls += 1
     return (torch.cat(outs) if outs else torch.empty(0)), calls
 
@@ -265,12 +260,12 @@ def _dedup(rows: _Rows) -> tuple[Tensor, Tensor]:
 
 
 @torch.no_grad()
-def swap_controls(planner: Any, base: PlannerInput, replacements: Tensor,
+def swap_controls(planner: Planner, base: PlannerInput, replacements: Tensor,
                   chunk_size: int = DEFAULT_CHUNK) -> CounterfactualResult:
     """Controls of ``base`` (K = 1 futures) and of ``base`` with agent ``n`` := ``replacements[:, n, k]``.
 
     Arguments:
-        planner: any object with ``plan(PlannerInput) -> [B]`` (black box).
+        planner: a :class:`planners.base.Planner` (or a plain plugin object), a black box.
         base: the scenes, ``futures [B, N, 1, T, 2]``.
         replacements: ``[B, N, K, T, 2]`` alternative futures per agent (samples, or
             perturbations for finite differences).
@@ -316,11 +311,10 @@ def swap_controls(planner: Any, base: PlannerInput, replacements: Tensor,
     u_cf = u[:, None, None].expand(b, n, k).clone()
     u_cf[agent_b, agent_n] = u_rows[b:].view(v, k)
     return CounterfactualResult(u=u, u_cf=u_cf, evaluated=evaluated, nonfinite=nonfinite, planner_calls=calls,
-                                planner_rows=int(reps.shape[0]), unique_rows=int(reps.shape[0]),
-                                total_rows=int(rows.scene.shape[0]))
+                                unique_rows=int(reps.shape[0]), total_rows=int(rows.scene.shape[0]))
 
 
-def counterfactual_controls(planner: Any, batch: SceneBatch, samples: Tensor,
+def counterfactual_controls(planner: Planner, batch: SceneBatch, samples: Tensor,
                             chunk_size: int = DEFAULT_CHUNK) -> CounterfactualResult:
     """``u = pi(y)`` [B] and ``u_nk = pi(y with agent n := samples[:, n, k])`` [B, N, K].
 
@@ -329,7 +323,7 @@ def counterfactual_controls(planner: Any, batch: SceneBatch, samples: Tensor,
     return swap_controls(planner, batch.true_planner_input(), samples, chunk_size)
 
 
-def counterfactual_weights(planner: Any, batch: SceneBatch, samples: Tensor, reduce: Reduce = "max",
+def counterfactual_weights(planner: Planner, batch: SceneBatch, samples: Tensor, reduce: Reduce = "max",
                            chunk_size: int = DEFAULT_CHUNK) -> Tensor:
     """``w_n = max_k |u - u_nk|`` (``reduce="max"``, cf_max) or the mean over ``k`` (cf_mean): [B, N]."""
     return counterfactual_controls(planner, batch, samples, chunk_size).weights(reduce)

@@ -172,7 +172,7 @@ def test_fast_path_chunks_and_masked_agents() -> None:
     batch = SceneBatch(**{**batch.__dict__, "mask": torch.zeros_like(batch.mask)})
     planner = _CountingPlanner()
     res = counterfactual_controls(planner, batch, noisy_samples(batch, 5), chunk_size=2)
-    assert sum(planner.sizes) == res.planner_rows == res.unique_rows <= batch.batch_size  # no agent row at all
+    assert sum(planner.sizes) == res.unique_rows <= batch.batch_size  # no agent row at all
     assert max(planner.sizes) <= 2 and res.planner_calls == len(planner.sizes)
     assert (res.weights() == 0).all()
 

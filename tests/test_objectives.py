@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import warnings
@@ -14,7 +15,7 @@ from torch import nn
 
 from capo.batch import SceneBatch
 from capo.data import FrameDataset
-from capo.objectives import BUILTIN, build_objective, register_builtins
+from capo.objectives import build_objective
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import OBJECTIVES, UnknownNameError, make_planner
@@ -25,15 +26,13 @@ from scenarios.jaywalk import JaywalkConfig
 sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode does not put tests/ on the path
 from test_counterfactual import PLANNER_NAMES, ROAD, make_batch  # noqa: E402  (shared scene builder)
 
-register_builtins()  # until the package metadata lists the capo.objectives entry points
-
 T, P = 8, 3
 SCENARIO = replace(JaywalkConfig(), future_steps=T, past_steps=P)
 SMALL = {"control_error": {"k": 3}, "grad_pred": {"k": 2}, "cf_mean": {"k": 3}, "cf_max": {"k": 3}}
 WEIGHTED = ("grad_pred", "grad_true", "cf_mean", "cf_max", "attention_weight")
-ESTIMATORS = {"nll": {"likelihood"}, "control_error": {"reparameterised", "score_function"},
-              "grad_pred": {"autograd", "adjoint", "finite_difference"},
-              "grad_true": {"autograd", "adjoint", "finite_difference"}, "cf_mean": {"counterfactual"},
+ESTIMATORS = {"nll": {"likelihood"}, "control_error": {"autograd", "score_function"},
+              "grad_pred": {"autograd", "sensitivity", "finite_difference"},
+              "grad_true": {"autograd", "sensitivity", "finite_difference"}, "cf_mean": {"counterfactual"},
               "cf_max": {"counterfactual"}, "attention": {"likelihood"}, "attention_weight": {"attention"}}
 
 
@@ -46,9 +45,7 @@ def tiny_model(kind: str) -> nn.Module:
 
 
 def quiet_objective(name: str, planner, **options) -> object:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # fallback notices, tested separately
-        return build_objective(name, planner, **{**SMALL.get(name, {}), **options})
+    return build_objective(name, planner, **{**SMALL.get(name, {}), **options})
 
 
 def far_batch() -> SceneBatch:
@@ -119,21 +116,45 @@ def test_contract(name: str, planner_name: str) -> None:
         assert moved > 0, "no gradient reached the model"
 
 
-def test_estimators_and_fallback_warnings() -> None:
-    idm, stopper = make_planner("idm"), make_planner("stopper")
-    assert build_objective("control_error", idm).estimator == "reparameterised"
-    assert build_objective("grad_true", idm).estimator == "autograd"
-    with pytest.warns(RuntimeWarning, match="score-function"):
-        assert build_objective("control_error", stopper).estimator == "score_function"
-    with pytest.warns(RuntimeWarning, match="finite-difference"):
-        obj = build_objective("grad_pred", stopper)
-    assert obj.estimator == "finite_difference"
+def test_estimators_and_notes(caplog: pytest.LogCaptureFixture) -> None:
+    """The estimator follows the planner's declared capabilities; a fallback is a note (logged once), no warning."""
+    idm, stopper, mpc = make_planner("idm"), make_planner("stopper"), make_planner("mpc")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert build_objective("control_error", idm).estimator == "autograd"
+        grad = build_objective("grad_true", idm)
+        assert grad.estimator == "autograd" and grad.notes == [] and grad.name == "grad_true"
+        with caplog.at_level(logging.INFO, logger="capo"):
+            ce = build_objective("control_error", stopper)
+            fd = build_objective("grad_pred", stopper)
+            sens = build_objective("grad_pred", mpc)
+    assert ce.estimator == "score_function" and "score-function" in ce.notes[0]
+    assert fd.estimator == "finite_difference" and len(fd.notes) == 1 and "finite-difference" in fd.notes[0]
+    assert sens.estimator == "sensitivity" and "sensitivity" in sens.notes[0]
+    assert build_objective("control_error", mpc).estimator == "score_function"  # its choices: autograd, score
+    logged = [r.getMessage() for r in caplog.records if r.name == "capo"]
+    assert logged == ce.notes + fd.notes + sens.notes
+    fd.note("planner StopperPlanner is not differentiable; using the finite-difference estimator")
+    assert len(fd.notes) == 1  # each note once
     with pytest.raises(ValueError, match="not differentiable"):
         build_objective("grad_true", stopper, method="autograd")
+    with pytest.raises(ValueError, match="control_gradient"):
+        build_objective("grad_true", stopper, method="sensitivity")
 
 
-class _AdjointIDM:
-    """A non-differentiable view of IDM offering ``control_gradient`` (what an OSQP adjoint would give)."""
+def test_estimator_choice_in_one_place() -> None:
+    from capo.objectives.estimators import choose_estimator, supported_estimators
+
+    assert supported_estimators(make_planner("idm"))[0] == "autograd"
+    assert supported_estimators(make_planner("mpc"))[0] == "sensitivity"
+    assert supported_estimators(make_planner("stopper")) == ("finite_difference", "score_function")
+    assert choose_estimator(make_planner("stopper"), "auto", ("autograd", "score_function")) == "score_function"
+    with pytest.raises(ValueError, match="unknown estimator"):
+        choose_estimator(make_planner("idm"), "magic", ("autograd",))
+
+
+class _SensitivityIDM:
+    """A plain plugin: a non-differentiable view of IDM offering ``control_gradient`` (as a solver's sensitivity)."""
 
     differentiable = False
 
@@ -151,11 +172,10 @@ class _AdjointIDM:
         return g
 
 
-def test_adjoint_path_is_used_and_matches_autograd() -> None:
+def test_sensitivity_path_is_used_and_matches_autograd() -> None:
     batch = make_batch(b=4, n=3, t=T, p=P)
-    with pytest.warns(RuntimeWarning, match="adjoint"):
-        adjoint = build_objective("grad_true", _AdjointIDM())
-    assert adjoint.estimator == "adjoint"
+    adjoint = build_objective("grad_true", _SensitivityIDM())
+    assert adjoint.estimator == "sensitivity" and "sensitivity" in adjoint.notes[0]
     model = tiny_model("r2p2")
     _, a = adjoint.loss(model, batch)
     _, b = build_objective("grad_true", make_planner("idm")).loss(model, batch)
@@ -182,11 +202,8 @@ def approaching_batch(gaps: tuple[float, float, float]) -> SceneBatch:
 
 
 @pytest.mark.parametrize(("planner_name", "method", "gaps"), [("idm", "autograd", (25.0, 30.0, 40.0)),
-                                                               ("mpc", "adjoint", (12.0, 16.0, 20.0))])
+                                                               ("mpc", "sensitivity", (12.0, 16.0, 20.0))])
 def test_finite_differences_match_exact_gradients(planner_name: str, method: str, gaps: tuple) -> None:
-    if planner_name not in PLANNER_NAMES or (method == "adjoint" and not hasattr(make_planner(planner_name),
-                                                                                   "control_gradient")):
-        pytest.skip(f"{planner_name} has no {method} gradient")
     batch = approaching_batch(gaps)
     inp = batch.true_planner_input()
     planner = make_planner(planner_name)
@@ -233,7 +250,7 @@ def test_nan_samples_are_zero_weight_and_counted(name: str) -> None:
     loss.backward()
 
 
-@pytest.mark.parametrize("name", sorted(BUILTIN))
+@pytest.mark.parametrize("name", OBJECTIVES.names())
 def test_empty_batch(name: str) -> None:
     objective = quiet_objective(name, make_planner("idm"))
     model = tiny_model(objective.predictor)
@@ -298,7 +315,7 @@ def test_control_error_gradient_is_unbiased(differentiable: bool) -> None:
     assert terms["control_error"] == pytest.approx(d_log_s + m * d_m, abs=0.02)  # E|m + sZ| itself
     assert float(model.offset.grad[0]) == pytest.approx(d_m, abs=0.05)
     assert float(model.log_std.grad[0]) == pytest.approx(d_log_s, abs=0.05)
-    assert objective.estimator == ("reparameterised" if differentiable else "score_function")
+    assert objective.estimator == ("autograd" if differentiable else "score_function")
 
 
 # --- training ------------------------------------------------------------------------------------

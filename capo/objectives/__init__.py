@@ -1,8 +1,9 @@
 """Training objectives: plugins of the ``capo.objectives`` entry-point group (paper Table II).
 
-``build_objective(name, planner, **options)`` builds one through the registry;
-:data:`BUILTIN` maps the built-in names to their classes (``register_builtins`` adds any
-missing from the registry in-process, e.g. before the package metadata is refreshed).
+``build_objective(name, planner, **options)`` builds one through the registry; the
+objective's ``name`` is the name it was registered under (built-ins: the package's
+entry points). A new objective subclasses :class:`Objective` and implements
+``compute_loss``; :mod:`capo.objectives.estimators` decides its gradient estimator.
 """
 
 from __future__ import annotations
@@ -12,29 +13,19 @@ from typing import Any
 from capo.objectives.attention import AttentionObjective, AttentionWeightObjective
 from capo.objectives.base import STAT_KEYS, Objective, WeightOptions
 from capo.objectives.control import ControlErrorObjective
-from capo.objectives.counterfactual import CFMaxObjective, CFMeanObjective
-from capo.objectives.gradient import GradPredObjective, GradTrueObjective
+from capo.objectives.counterfactual import CFMaxObjective, CFMeanObjective, CounterfactualObjective
+from capo.objectives.estimators import ESTIMATORS, choose_estimator
+from capo.objectives.gradient import GradientObjective, GradPredObjective, GradTrueObjective
 from capo.objectives.likelihood import NLLObjective
 from capo.registry import OBJECTIVES
+from planners.base import Planner
 
-BUILTIN: dict[str, type[Objective]] = {cls.name: cls for cls in (
-    NLLObjective, ControlErrorObjective, GradPredObjective, GradTrueObjective, CFMeanObjective, CFMaxObjective,
-    AttentionObjective, AttentionWeightObjective)}
+__all__ = ["ESTIMATORS", "STAT_KEYS", "AttentionObjective", "AttentionWeightObjective", "CFMaxObjective",
+           "CFMeanObjective", "ControlErrorObjective", "CounterfactualObjective", "GradPredObjective",
+           "GradTrueObjective", "GradientObjective", "NLLObjective", "Objective", "WeightOptions", "build_objective",
+           "choose_estimator"]
 
 
-def build_objective(name: str, planner: Any, **options: Any) -> Objective:
+def build_objective(name: str, planner: Planner, **options: Any) -> Objective:
     """The objective registered as ``name``, holding ``planner``; an unknown name lists the known ones."""
-    return OBJECTIVES.get(name)(planner, **options)
-
-
-def register_builtins() -> None:
-    """Register every built-in objective the registry does not know yet (in-process)."""
-    known = set(OBJECTIVES.names())
-    for name, cls in BUILTIN.items():
-        if name not in known:
-            OBJECTIVES.register(name, cls)
-
-
-__all__ = ["BUILTIN", "STAT_KEYS", "AttentionObjective", "AttentionWeightObjective", "CFMaxObjective",
-           "CFMeanObjective", "ControlErrorObjective", "GradPredObjective", "GradTrueObjective", "NLLObjective",
-           "Objective", "WeightOptions", "build_objective", "register_builtins"]
+    return OBJECTIVES.get(name)(planner, name=name, **options)

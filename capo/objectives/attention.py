@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.objectives.base import Objective, WeightOptions, require_likelihood
+from planners.base import Planner
 
 _UNIFORM = WeightOptions()
 
@@ -47,7 +48,6 @@ class AttentionObjective(Objective):
         >>> loss, terms = AttentionObjective(planner).loss(AttentionPredictor(cfg), batch)
     """
 
-    name = "attention"
     predictor = "attention"
     weighted: ClassVar[bool] = False
 
@@ -64,20 +64,21 @@ class AttentionObjective(Objective):
         ego = _with_output(model.ego_log_prob, batch, out)
         return logq, ego, out.alpha.detach()
 
-    def _agent_weights(self, alpha: Tensor, valid: Tensor) -> Tensor:
+    def agent_weights(self, alpha: Tensor, valid: Tensor) -> Tensor:
+        """Raw agent weights ``[B, N]`` from the attention ``alpha`` (uniform here; overridden to weight)."""
         return valid.to(alpha.dtype)
 
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         logq, ego, alpha = self._forward(model, batch)
         options = self.options if self.weighted else _UNIFORM
-        agents, terms = self._weighted_nll(logq, self._agent_weights(alpha, batch.mask), batch.mask, options)
+        agents, terms = self.weighted_nll(logq, self.agent_weights(alpha, batch.mask), batch.mask, options)
         if not self.weighted:  # uniform weights: no weight statistics to log
             terms = {"nll": terms["nll"]}
         ego_nll = -ego.mean()
         terms["ego_nll"] = float(ego_nll.detach())
         return agents + ego_nll, terms
 
-    def _empty(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def empty_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         ego_nll = -_with_output(model.ego_log_prob, batch, model(batch)).mean()
         return ego_nll, {"nll": 0.0, "ego_nll": float(ego_nll.detach())}
 
@@ -85,14 +86,13 @@ class AttentionObjective(Objective):
 class AttentionWeightObjective(AttentionObjective):
     """Agents' NLL weighted by the head-averaged ego attention ``alpha`` (detached) + ego NLL (Algorithm 1)."""
 
-    name = "attention_weight"
     Options = WeightOptions
     weighted = True
 
-    def __init__(self, planner: Any, **options: Any) -> None:
+    def __init__(self, planner: Planner, **options: Any) -> None:
         super().__init__(planner, **options)
         self.estimator = "attention"
 
-    def _agent_weights(self, alpha: Tensor, valid: Tensor) -> Tensor:
+    def agent_weights(self, alpha: Tensor, valid: Tensor) -> Tensor:
         scenes = valid.any(dim=1).sum().clamp_min(1)
         return alpha * (valid.sum() / scenes).to(alpha.dtype)  # see the module docstring

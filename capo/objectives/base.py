@@ -5,8 +5,12 @@ and maps ``(model, batch)`` to a scalar loss plus named float terms to log::
 
     objective = build_objective("cf_max", planner, k=10)
     loss, terms = objective.loss(model, batch)   # terms["loss"], terms["nll"], ...
+    objective.name                               # the registry name it was built under
     objective.estimator                          # how the loss/weights were estimated
+    objective.notes                              # user-facing notes (estimator choice), each once
     objective.stats                              # cumulative counters (ints)
+
+A new objective subclasses :class:`Objective` and implements ``compute_loss``.
 
 Weighted objectives (paper eq. whatif-loss) reduce as
 
@@ -21,7 +25,8 @@ whose weights are all zero gives ``0 * sum(log q)`` (finite, zero gradient,
 
 from __future__ import annotations
 
-import warnings
+import abc
+import logging
 from dataclasses import dataclass, fields, replace
 from typing import Any, ClassVar, Literal
 
@@ -29,11 +34,11 @@ import torch
 from torch import Tensor, nn
 
 from capo.batch import SceneBatch
-from planners.base import PlannerInput
+from planners.base import Planner, PlannerInput, as_planner
 
 Normalize = Literal["none", "batch_mean", "sum_to_count"]
-STAT_KEYS = ("batches", "planner_calls", "planner_rows", "zero_weight_batches", "nan_batches", "empty_batches",
-             "fallback_batches")
+STAT_KEYS = ("batches", "planner_calls", "planner_rows", "zero_weight_batches", "nan_batches", "empty_batches")
+log = logging.getLogger("capo")
 
 
 @dataclass(frozen=True)
@@ -155,28 +160,32 @@ def require_likelihood(objective: str, model: Any) -> None:
 # --- the base class ---------------------------------------------------------------------------
 
 
-class Objective:
+class Objective(abc.ABC):
     """Base of every objective: ``Objective(planner, **options)``, ``loss(model, batch)``.
 
-    Class attributes: ``name`` (registry name), ``predictor`` (the predictor it trains by
-    default), ``Options`` (frozen dataclass of its options), ``metric_key`` (the term a
-    held-out evaluation should select on), ``samples_option`` (the option that
-    ``TrainConfig.k`` sets, if any). Instances: ``planner``, ``options``, ``estimator``
-    (str), ``stats`` (cumulative ints, keys ``STAT_KEYS``).
+    Subclasses implement ``compute_loss`` (and may override ``empty_loss``, the loss of a
+    batch without a valid agent). Class attributes: ``predictor`` (the predictor it
+    trains by default), ``Options`` (frozen dataclass of its options), ``metric_key``
+    (the term a held-out evaluation should select on), ``samples_option`` (the option
+    that ``TrainConfig.k`` sets, if any). Instances: ``name`` (the registry name given by
+    ``build_objective``; the class name otherwise), ``planner`` (a
+    :class:`planners.base.Planner`), ``options``, ``estimator`` (str), ``notes`` (each
+    user-facing note once, also logged to the ``capo`` logger), ``stats`` (cumulative
+    ints, keys ``STAT_KEYS``).
     """
 
-    name: ClassVar[str] = "objective"
     predictor: ClassVar[str] = "r2p2"
     Options: ClassVar[type] = NoOptions
     metric_key: ClassVar[str] = "loss"
     samples_option: ClassVar[str | None] = None
 
-    def __init__(self, planner: Any, **options: Any) -> None:
-        self.planner = planner
+    def __init__(self, planner: Planner, *, name: str | None = None, **options: Any) -> None:
+        self.name = name or type(self).__name__
+        self.planner = as_planner(planner)
         self.options = make_options(self.Options, self.name, options)
         self.estimator = "likelihood"
+        self.notes: list[str] = []
         self.stats: dict[str, int] = {k: 0 for k in STAT_KEYS}
-        self._fallback = False
 
     def set_options(self, **options: Any) -> None:
         """Replace some options (e.g. the sample count from a training config)."""
@@ -196,35 +205,36 @@ class Objective:
         calls = self.stats["planner_calls"]
         if not bool(batch.mask.any()):
             self.stats["empty_batches"] += 1
-            loss, terms = self._empty(model, batch)
+            loss, terms = self.empty_loss(model, batch)
         else:
-            if self._fallback:
-                self.stats["fallback_batches"] += 1
-            loss, terms = self._loss(model, batch)
+            loss, terms = self.compute_loss(model, batch)
         terms["loss"] = float(loss.detach())
         terms["planner_calls"] = float(self.stats["planner_calls"] - calls)
         return loss, terms
 
-    # subclasses implement these two
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        """(scalar loss, terms with at least ``nll``) of a batch with at least one valid agent."""
 
-    def _empty(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def empty_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        """Loss of a batch without a valid agent: zero, with zero gradients."""
         return zero_loss(model), {"nll": 0.0}
 
-    # shared pieces
-    def _fall_back(self, estimator: str, why: str) -> None:
-        """Record a fallback estimator and say so once."""
-        self.estimator = estimator
-        self._fallback = True
-        warnings.warn(f"objective {self.name!r}: {why}; using the {estimator.replace('_', '-')} estimator",
-                      RuntimeWarning, stacklevel=3)
+    # --- for subclasses -------------------------------------------------------------------------
 
-    def _count_planner(self, calls: int, rows: int) -> None:
+    def note(self, message: str) -> None:
+        """Keep a user-facing note (e.g. the estimator choice) once, and log it once."""
+        message = f"objective {self.name!r}: {message}"
+        if message not in self.notes:
+            self.notes.append(message)
+            log.info(message)
+
+    def count_planner(self, calls: int, rows: int) -> None:
+        """Add planner calls and scenes planned to ``stats``."""
         self.stats["planner_calls"] += int(calls)
         self.stats["planner_rows"] += int(rows)
 
-    def _weighted_nll(self, logq: Tensor, w: Tensor, valid: Tensor, options: WeightOptions,
+    def weighted_nll(self, logq: Tensor, w: Tensor, valid: Tensor, options: WeightOptions,
                       nan: bool = False) -> tuple[Tensor, dict[str, float]]:
         """``sum w (-log q) / valid count`` with the bad-input rules of the module docstring.
 

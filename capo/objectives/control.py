@@ -6,9 +6,9 @@ r"""``control_error`` (the paper's R2P2 Gain_pi1): expected control error of the
 with :math:`\hat y` a joint sample of every agent and :math:`\pi(\hat y)` the planner's
 control on that sample alone (K = 1 per planning problem), estimated with ``k`` samples.
 
-Two estimators, picked from the planner:
+Two estimators, picked from the planner by :func:`capo.objectives.estimators.choose_estimator`:
 
-- ``"reparameterised"`` (``planner.differentiable``): reparameterised samples through
+- ``"autograd"`` (``planner.differentiable``): reparameterised samples through
   ``planner.plan`` with autograd, ``mean_k |u - pi(yhat_k)|``;
 - ``"score_function"`` (any other planner, a black box). The paper gives no estimator
   for non-differentiable planners; this one is ours. With ``c_k = |u - pi(yhat_k)|``
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
@@ -46,6 +46,8 @@ from capo.objectives.base import (
     standing_still,
     zero_loss,
 )
+from capo.objectives.estimators import choose_estimator, estimator_note
+from planners.base import Planner
 
 
 @dataclass(frozen=True)
@@ -71,25 +73,26 @@ class ControlErrorObjective(Objective):
         >>> loss, terms = obj.loss(model, batch)  # terms["control_error"] in m/s^2
     """
 
-    name = "control_error"
     Options = ControlErrorOptions
     metric_key = "control_error"
     samples_option = "k"
 
-    def __init__(self, planner: Any, **options: Any) -> None:
-        super().__init__(planner, **options)
-        if getattr(planner, "differentiable", False):
-            self.estimator = "reparameterised"
-        else:
-            self._fall_back("score_function", f"planner {type(planner).__name__} is not differentiable")
+    estimators: ClassVar[tuple[str, ...]] = ("autograd", "score_function")
 
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def __init__(self, planner: Planner, **options: Any) -> None:
+        super().__init__(planner, **options)
+        self.estimator = choose_estimator(self.planner, "auto", self.estimators)
+        note = estimator_note(self.planner, self.estimator)
+        if note:
+            self.note(note)
+
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         o: ControlErrorOptions = self.options
         b = batch.batch_size
         true_inp = batch.true_planner_input()
         with torch.no_grad():
             u = self.planner.plan(true_inp).detach()  # [B]
-        self._count_planner(1, b)
+        self.count_planner(1, b)
         score = self.estimator == "score_function"
         with torch.no_grad() if score else contextlib.nullcontext():
             samples = model.sample(batch, o.k)  # [B, N, K, T, 2]
@@ -101,10 +104,10 @@ class ControlErrorObjective(Objective):
         inp = per_sample_input(true_inp, samples)
         if score:
             u_hat, calls = plan_in_chunks(self.planner, inp.index, b * o.k, o.chunk_size)
-            self._count_planner(calls, b * o.k)
+            self.count_planner(calls, b * o.k)
         else:
             u_hat = self.planner.plan(inp)
-            self._count_planner(1, b * o.k)
+            self.count_planner(1, b * o.k)
         cost = (u[:, None].to(u_hat.dtype) - u_hat.view(b, o.k)).abs()  # [B, K]
         cost = torch.where(scenes[:, None], cost, torch.zeros_like(cost))
         n_scenes = scenes.sum().clamp_min(1)

@@ -8,7 +8,7 @@ per agent (detached) and the counterfactual engine (:mod:`capo.counterfactual`),
     \qquad w_n = \operatorname{mean}_k |\cdot| \quad \text{(cf\_mean)},
 
 then the weighted NLL of :mod:`capo.objectives.base` (eq. whatif-loss). The planner is a
-black box: only ``plan`` is called, so any planner works (estimator ``"counterfactual"``).
+black box: only ``plan_many`` is called, so any planner works (estimator ``"counterfactual"``).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from capo.batch import SceneBatch
 from capo.counterfactual import DEFAULT_CHUNK, Reduce, counterfactual_controls
 from capo.objectives.base import Objective, WeightOptions
+from planners.base import Planner
 
 
 @dataclass(frozen=True)
@@ -39,37 +40,41 @@ class CounterfactualOptions(WeightOptions):
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
 
 
-class CFMaxObjective(Objective):
-    """NLL weighted by ``max_k |u - u_nk|`` (Table II, Weight_pik; the paper's best method).
+class CounterfactualObjective(Objective):
+    """NLL weighted by a reduction over ``k`` of ``|u - u_nk|``; subclasses set ``reduce``."""
 
-    Example:
-        >>> obj = CFMaxObjective(MPCPlanner(), k=10)
-        >>> loss, terms = obj.loss(model, batch)  # terms: w_mean, w_max, unique_rows, ...
-    """
-
-    name = "cf_max"
     Options = CounterfactualOptions
     samples_option = "k"
-    reduce: ClassVar[Reduce] = "max"
+    reduce: ClassVar[Reduce]
 
-    def __init__(self, planner: Any, **options: Any) -> None:
+    def __init__(self, planner: Planner, **options: Any) -> None:
         super().__init__(planner, **options)
         self.estimator = "counterfactual"
 
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         o: CounterfactualOptions = self.options
         with torch.no_grad():
             samples = model.sample(batch, o.k)
         res = counterfactual_controls(self.planner, batch, samples, o.chunk_size)
-        self._count_planner(res.planner_calls, res.planner_rows)
-        loss, terms = self._weighted_nll(model.log_prob(batch), res.weights(self.reduce), batch.mask, o,
-                                         nan=bool(res.nonfinite.any()))
+        self.count_planner(res.planner_calls, res.unique_rows)
+        loss, terms = self.weighted_nll(model.log_prob(batch), res.weights(self.reduce), batch.mask, o,
+                                        nan=bool(res.nonfinite.any()))
         terms["unique_frac"] = res.unique_rows / max(res.total_rows, 1)
         return loss, terms
 
 
-class CFMeanObjective(CFMaxObjective):
+class CFMaxObjective(CounterfactualObjective):
+    """NLL weighted by ``max_k |u - u_nk|`` (Table II, Weight_pik; the paper's best method).
+
+    Example:
+        >>> obj = build_objective("cf_max", MPCPlanner(), k=10)
+        >>> loss, terms = obj.loss(model, batch)  # terms: w_mean, w_max, unique_frac, ...
+    """
+
+    reduce = "max"
+
+
+class CFMeanObjective(CounterfactualObjective):
     """NLL weighted by ``mean_k |u - u_nk|`` (Table II, Weight_pi)."""
 
-    name = "cf_mean"
     reduce = "mean"

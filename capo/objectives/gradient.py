@@ -6,11 +6,12 @@ r"""``grad_pred`` (Weight_grad-yhat) and ``grad_true`` (Weight_grad-y): NLL weig
 
 the 1-norm summing ``|d u / d y_{n,t,xy}|`` over the T steps and both coordinates, then
 the weighted NLL of :mod:`capo.objectives.base`. The paper's gradient baselines (after
-Ivanovic et al. 2021) assume a differentiable planner; for the others we fall back:
+Ivanovic et al. 2021) assume a differentiable planner; the estimator is picked by
+:func:`capo.objectives.estimators.choose_estimator` from what the planner declares:
 
 - ``"autograd"``: ``planner.differentiable`` -> ``torch.autograd.grad`` of ``plan``;
-- ``"adjoint"``: the planner offers ``control_gradient(inp) -> [B, N, K, T, 2]``
-  (e.g. an optimiser differentiating its solution, OSQP adjoint derivatives);
+- ``"sensitivity"``: ``planner.has_control_gradient`` -> ``planner.control_gradient(inp)``
+  ``[B, N, K, T, 2]`` (e.g. the MPC's KKT sensitivity of its solution);
 - ``"finite_difference"``: central differences with step ``fd_step`` over each valid
   agent's ``T * 2`` coordinates, every perturbed problem batched through the
   counterfactual engine (``4 T`` rows per agent, de-duplicated, chunked). A piecewise
@@ -18,14 +19,15 @@ Ivanovic et al. 2021) assume a differentiable planner; for the others we fall ba
   where a perturbation crosses a threshold; all-zero batches are counted in
   ``stats["zero_weight_batches"]``.
 
-``method="auto"`` picks the first that applies, in that order, and warns once when it
-is not autograd.
+``method="auto"`` picks the first that applies, in that order, and notes it
+(``objective.notes``) when it is not autograd.
 """
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
@@ -33,9 +35,11 @@ from torch import Tensor, nn
 from capo.batch import SceneBatch
 from capo.counterfactual import DEFAULT_CHUNK, swap_controls
 from capo.objectives.base import Objective, WeightOptions, finite_agents, per_sample_input, standing_still
-from planners.base import PlannerInput
+from capo.objectives.estimators import choose_estimator, estimator_note, planner_label
+from planners.base import Planner, PlannerInput, as_planner
 
-Method = Literal["auto", "autograd", "adjoint", "finite_difference"]
+Method = Literal["auto", "autograd", "sensitivity", "finite_difference"]
+METHODS = ("autograd", "sensitivity", "finite_difference")
 
 
 @dataclass(frozen=True)
@@ -48,8 +52,8 @@ class GradientOptions(WeightOptions):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.method not in ("auto", "autograd", "adjoint", "finite_difference"):
-            raise ValueError(f"method must be auto, autograd, adjoint or finite_difference, got {self.method!r}")
+        if self.method not in ("auto", *METHODS):
+            raise ValueError(f"method must be auto, {', '.join(METHODS)}, got {self.method!r}")
         if not self.fd_step > 0:
             raise ValueError(f"fd_step must be > 0 m, got {self.fd_step}")
 
@@ -66,12 +70,13 @@ class GradPredOptions(GradientOptions):
             raise ValueError(f"k must be >= 1, got {self.k}")
 
 
-def control_gradient(planner: Any, inp: PlannerInput, method: str, fd_step: float = 0.05,
+def control_gradient(planner: Planner, inp: PlannerInput, method: str, fd_step: float = 0.05,
                      chunk_size: int = DEFAULT_CHUNK) -> tuple[Tensor, int, int]:
     """``d u / d futures`` for K = 1 inputs: (gradient [B, N, T, 2], planner calls, scenes planned).
 
-    ``method`` is ``"autograd"``, ``"adjoint"`` or ``"finite_difference"`` (see module docstring).
+    ``method`` is ``"autograd"``, ``"sensitivity"`` or ``"finite_difference"`` (see module docstring).
     """
+    planner = as_planner(planner)
     b = inp.batch_size
     if method == "autograd":
         fut = inp.futures.detach().clone().requires_grad_(True)
@@ -79,10 +84,8 @@ def control_gradient(planner: Any, inp: PlannerInput, method: str, fd_step: floa
             u = planner.plan(replace(inp, futures=fut))
             grad = torch.autograd.grad(u.sum(), fut, allow_unused=True)[0] if u.requires_grad else None
         return (torch.zeros_like(fut) if grad is None else grad)[:, :, 0].detach(), 1, b
-    if method == "adjoint":
-        with torch.no_grad():
-            grad = planner.control_gradient(inp)
-        return grad.detach()[:, :, 0], 1, b
+    if method == "sensitivity":
+        return planner.control_gradient(inp)[:, :, 0], 1, b
     if method != "finite_difference":
         raise ValueError(f"unknown gradient method {method!r}")
     t = inp.futures.shape[3]
@@ -90,7 +93,7 @@ def control_gradient(planner: Any, inp: PlannerInput, method: str, fd_step: floa
     shifts = torch.cat([unit, -unit])  # [4T, T, 2]: +h then -h on each coordinate
     res = swap_controls(planner, inp, inp.futures[:, :, :1] + shifts, chunk_size)
     diff = (res.u_cf[..., : 2 * t] - res.u_cf[..., 2 * t:]) / (2.0 * fd_step)  # [B, N, 2T]
-    return diff.view(*diff.shape[:2], t, 2), res.planner_calls, res.planner_rows
+    return diff.view(*diff.shape[:2], t, 2), res.planner_calls, res.unique_rows
 
 
 def l1_sensitivity(grad: Tensor, mask: Tensor) -> Tensor:
@@ -99,69 +102,70 @@ def l1_sensitivity(grad: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask, w, torch.zeros_like(w))
 
 
-class GradTrueObjective(Objective):
-    """NLL weighted by ``||grad_{y_n} pi(y)||_1`` at the true futures (Table II, Weight_grad-y).
+class GradientObjective(Objective):
+    """NLL weighted by the L1 norm of the planner's control gradient; subclasses implement ``raw_weights``."""
 
-    Example:
-        >>> obj = GradTrueObjective(IDMPlanner())  # autograd
-        >>> obj = GradTrueObjective(StopperPlanner(), fd_step=0.05)  # finite differences (warns)
-    """
-
-    name = "grad_true"
     Options = GradientOptions
+    estimators: ClassVar[tuple[str, ...]] = METHODS
 
-    def __init__(self, planner: Any, **options: Any) -> None:
+    def __init__(self, planner: Planner, **options: Any) -> None:
         super().__init__(planner, **options)
-        method = self.options.method
-        differentiable = bool(getattr(planner, "differentiable", False))
-        has_adjoint = callable(getattr(planner, "control_gradient", None))
-        if method == "autograd" and not differentiable:
-            raise ValueError(f"planner {type(planner).__name__} is not differentiable: no autograd gradient")
-        if method == "adjoint" and not has_adjoint:
-            raise ValueError(f"planner {type(planner).__name__} has no control_gradient(inp)")
-        if method == "auto":
-            method = "autograd" if differentiable else "adjoint" if has_adjoint else "finite_difference"
-        self.estimator = method
-        if method != "autograd" and self.options.method == "auto":
-            self._fall_back(method, f"planner {type(planner).__name__} is not differentiable")
+        self.estimator = choose_estimator(self.planner, self.options.method, self.estimators)
+        note = estimator_note(self.planner, self.estimator)
+        if note and self.options.method == "auto":
+            self.note(note)
 
-    def _gradient(self, inp: PlannerInput) -> Tensor:
+    @abc.abstractmethod
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+        """Raw weights [B, N]; NaN where unusable (zeroed and counted by the reduction)."""
+
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        w = self.raw_weights(model, batch)
+        return self.weighted_nll(model.log_prob(batch), w, batch.mask, self.options)
+
+    def gradient(self, inp: PlannerInput) -> Tensor:
+        """``d u / d futures`` ``[B, N, T, 2]`` of K = 1 problems with the objective's estimator (counted)."""
         o = self.options
         try:
             grad, calls, rows = control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size)
-        except NotImplementedError:
-            if self.estimator != "adjoint":
+        except NotImplementedError:  # a plugin's control_gradient that turns out not to be implemented
+            if self.estimator != "sensitivity":
                 raise
-            self._fall_back("finite_difference", f"{type(self.planner).__name__}.control_gradient is not implemented")
+            self.estimator = "finite_difference"
+            self.note(f"{planner_label(self.planner)}.control_gradient is not implemented; "
+                      "using the finite-difference estimator")
             grad, calls, rows = control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size)
-        self._count_planner(calls, rows)
+        self.count_planner(calls, rows)
         return grad
 
-    def _weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
-        """Raw weights [B, N]; NaN where unusable (zeroed and counted by the reduction)."""
-        return l1_sensitivity(self._gradient(batch.true_planner_input()), batch.mask)
 
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
-        w = self._weights(model, batch)
-        return self._weighted_nll(model.log_prob(batch), w, batch.mask, self.options)
+class GradTrueObjective(GradientObjective):
+    """NLL weighted by ``||grad_{y_n} pi(y)||_1`` at the true futures (Table II, Weight_grad-y).
+
+    Example:
+        >>> obj = build_objective("grad_true", IDMPlanner())  # autograd
+        >>> obj = build_objective("grad_true", StopperPlanner(), fd_step=0.05)  # finite differences (noted)
+    """
+
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+        return l1_sensitivity(self.gradient(batch.true_planner_input()), batch.mask)
 
 
-class GradPredObjective(GradTrueObjective):
+class GradPredObjective(GradientObjective):
     """NLL weighted by ``E_yhat ||grad_{yhat_n} pi(yhat)||_1`` over ``k`` joint samples (Weight_grad-yhat).
 
     Each joint sample is its own planning problem (K = 1); the gradient is taken at the
     sample, so the weight measures the planner's sensitivity where the model puts mass.
     """
 
-    name = "grad_pred"
     Options = GradPredOptions
 
-    def _weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
         k = self.options.k
         with torch.no_grad():
             samples = model.sample(batch, k)  # [B, N, K, T, 2], constants here
         finite = finite_agents(samples)
         inp = per_sample_input(batch.true_planner_input(), standing_still(samples, batch))
-        w = l1_sensitivity(self._gradient(inp), inp.mask)  # [B*K, N]
+        w = l1_sensitivity(self.gradient(inp), inp.mask)  # [B*K, N]
         w = w.view(batch.batch_size, k, -1).mean(dim=1)
         return torch.where(finite, w, torch.full_like(w, float("nan")))  # a NaN agent gets weight 0

@@ -21,10 +21,8 @@ class NLLObjective(Objective):
         >>> loss, terms = NLLObjective(planner).loss(model, batch)
     """
 
-    name = "nll"
-
-    def _loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         logq = model.log_prob(batch)
         w = batch.mask.to(logq.dtype)  # uniform: the shared reduction then is the plain mean
-        loss, terms = self._weighted_nll(logq, w, batch.mask, _UNIFORM)
+        loss, terms = self.weighted_nll(logq, w, batch.mask, _UNIFORM)
         return loss, {"nll": terms["nll"]}
