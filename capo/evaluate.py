@@ -2,12 +2,16 @@
 
 Per episode it records the outcome, average speed, average absolute jerk, the
 predictor's ADE/FDE against the futures the pedestrians then realise, the control
-error ``|pi(y) - pi(yhat)|`` with ``y`` those realised futures, and every fallback
-(NaN predictions, a planner that raised, a control that was NaN or out of bounds).
+error ``|pi(y) - pi(yhat)|`` with ``y`` those realised futures, every fallback
+(NaN predictions, a planner that raised, a control that was NaN or out of bounds)
+and the planner's wall time per step. The row's metric fields are those of
+:data:`capo.metrics.METRICS`, each computed from the episode's
+:class:`capo.metrics.EpisodeRecord`.
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
@@ -16,8 +20,9 @@ import torch
 from torch import Tensor
 
 from capo.batch import SceneBatch
+from capo.metrics import EpisodeRecord, episode_row
 from capo.predictors.base import Predictor, check_futures
-from planners.base import Planner, PlannerInput, RoadSpec, as_planner
+from planners.base import PlannerInput, RoadSpec
 from scenarios.jaywalk import OUTCOME_NAMES, JaywalkConfig, JaywalkSim, Observation
 
 
@@ -48,25 +53,27 @@ class SafePlan:
     fallback: Tensor  # [B] bool
 
 
-def safe_plan(planner: Planner, inp: PlannerInput, bounds: tuple[float, float], brake: float) -> SafePlan:
+def safe_plan(planner: Any, inp: PlannerInput, bounds: tuple[float, float], brake: float) -> SafePlan:
     """Run the planner; an exception, a NaN or a control outside ``bounds`` becomes ``brake``.
 
-    Scenes the planner answered with its own fallback (``Planner.plan_report``, e.g. a
-    failed solve) are flagged too; their control is the planner's.
+    A planner may report its own internal fallbacks (e.g. a failed solve) through an
+    optional ``last_fallbacks`` bool tensor [B]; those are counted too.
     """
     b = inp.batch_size
-    internal = torch.zeros(b, dtype=torch.bool)
     try:
         with torch.no_grad():
-            report = as_planner(planner).plan_report(inp)
-        raw = report.control.detach().to(torch.float32).reshape(-1)
-        internal = report.fallback.reshape(-1)
+            raw = planner.plan(inp).detach().to(torch.float32).reshape(-1)
+        if raw.shape != (b,):
+            raise ValueError(f"planner returned shape {tuple(raw.shape)}, expected ({b},)")
     except Exception:  # noqa: BLE001 - a planner bug must not end the evaluation; it is counted
         raw = torch.full((b,), float("nan"))
     lo, hi = bounds
     invalid = ~torch.isfinite(raw) | (raw < lo - 1e-6) | (raw > hi + 1e-6)
     control = torch.where(invalid, brake, raw)
-    return SafePlan(control=control, raw=raw, fallback=invalid | internal)
+    internal = getattr(planner, "last_fallbacks", None)
+    if isinstance(internal, Tensor) and internal.shape == (b,):
+        invalid = invalid | internal.to(torch.bool)
+    return SafePlan(control=control, raw=raw, fallback=invalid)
 
 
 @dataclass
@@ -80,7 +87,7 @@ class _Pending:
 
 
 class _Accumulator:
-    """Per-episode sums, turned into rows at the end."""
+    """Per-episode sums (an :class:`EpisodeRecord`'s ``totals``) and per-step traces."""
 
     def __init__(self, n: int) -> None:
         z = lambda: torch.zeros(n, dtype=torch.float64)  # noqa: E731
@@ -88,6 +95,38 @@ class _Accumulator:
         self.ade, self.fde, self.pred_steps = z(), z(), z()
         self.control_error, self.control_steps = z(), z()
         self.planner_fallbacks, self.prediction_fallbacks = z(), z()
+        self.planner_s = z()  # this episode's share of the driving planner calls' wall time
+        self._n = n
+        self._steps: list[tuple[Tensor, dict[str, Tensor]]] = []  # (idx, values [A]) per step
+        self._traces: dict[str, Tensor] | None = None
+
+    def trace_step(self, idx: Tensor, **values: Tensor) -> None:
+        """Record one step's values [A] (``speed``, ``accel``, ``planner_s``) of the episodes ``idx``."""
+        self._steps.append((idx.clone(), {k: v.detach().double() for k, v in values.items()}))
+
+    def _stacked(self) -> dict[str, Tensor]:
+        """[steps, n] per traced value, NaN where an episode was not running; built once."""
+        if self._traces is None:
+            active = torch.zeros(len(self._steps), self._n, dtype=torch.bool)
+            traces: dict[str, Tensor] = {}
+            for t, (idx, values) in enumerate(self._steps):
+                active[t, idx] = True
+                for k, v in values.items():
+                    traces.setdefault(k, torch.full((len(self._steps), self._n), float("nan"), dtype=torch.float64))
+                    traces[k][t, idx] = v
+            traces["_active"] = active
+            self._traces = traces
+        return self._traces
+
+    def record(self, e: int, seed: int, outcome: str, distance: float) -> EpisodeRecord:
+        """Episode ``e``'s totals and the trace of the steps it ran."""
+        totals = {k: float(v[e].item()) for k, v in vars(self).items()
+                  if not k.startswith("_") and isinstance(v, Tensor)}
+        stacked = self._stacked()
+        ran = stacked["_active"][:, e]
+        trace = {k: v[:, e][ran] for k, v in stacked.items() if k != "_active"}
+        return EpisodeRecord(seed=seed, outcome=outcome, steps=int(totals["steps"]), distance=distance,
+                             totals=totals, trace=trace)
 
 
 class Recorder(Protocol):
@@ -103,9 +142,13 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
                  recorder: Recorder | None = None) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
-    Row keys: ``episode_seed, outcome, steps, distance, speed, jerk, ade, fde,
-    control_error, planner_fallbacks, prediction_fallbacks`` (ADE/FDE NaN when no
-    pedestrian was ever observed).
+    Row keys: :func:`capo.metrics.episode_fields` (``episode_seed, outcome, steps,
+    distance, speed, jerk, ade, fde, control_error, planner_fallbacks,
+    prediction_fallbacks, planner_ms`` with the built-in metrics; ADE/FDE NaN when no
+    pedestrian was ever observed). ``planner_ms`` times the planner call that
+    produced the applied control (not the counterfactual calls of the control
+    error); all active episodes share one batched call, whose time is divided evenly
+    among them.
     """
     sim = JaywalkSim(cfg, seeds)
     road = road_spec(cfg)
@@ -136,7 +179,10 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
         futures, n_bad = check_futures(futures, batch)
         acc.prediction_fallbacks[idx] += n_bad.double()
         inp = batch.planner_input(futures)
+        t0 = time.perf_counter()
         plan = safe_plan(planner, inp, bounds, brake)
+        planner_s = (time.perf_counter() - t0) / len(idx)
+        acc.planner_s[idx] += planner_s
         acc.planner_fallbacks[idx] += plan.fallback.double()
         pending.append(_Pending(t=sim.t, idx=idx, inp=inp, control=plan.control))
         control = torch.zeros(n)
@@ -146,6 +192,8 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
         acc.speed[idx] += 0.5 * (v_before[idx] + sim.v[idx]).double()
         acc.jerk[idx] += ((sim.a[idx] - prev_a[idx]).abs() / dt).double()
         acc.steps[idx] += 1
+        acc.trace_step(idx, speed=sim.v[idx], accel=sim.a[idx],
+                       planner_s=torch.full((len(idx),), planner_s, dtype=torch.float64))
         prev_a = sim.a.clone()
         flush(sim.t)
         if on_episode_done is not None:
@@ -158,24 +206,8 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
     if recorder is not None:
         recorder.finish(sim)
 
-    rows = []
-    for e in range(n):
-        steps = max(acc.steps[e].item(), 1.0)
-        pred_steps = acc.pred_steps[e].item()
-        rows.append({
-            "episode_seed": int(seeds[e]),
-            "outcome": OUTCOME_NAMES[int(sim.outcome[e])],
-            "steps": int(acc.steps[e].item()),
-            "distance": float(sim.x[e]),
-            "speed": acc.speed[e].item() / steps,
-            "jerk": acc.jerk[e].item() / steps,
-            "ade": acc.ade[e].item() / pred_steps if pred_steps else float("nan"),
-            "fde": acc.fde[e].item() / pred_steps if pred_steps else float("nan"),
-            "control_error": acc.control_error[e].item() / max(acc.control_steps[e].item(), 1.0),
-            "planner_fallbacks": int(acc.planner_fallbacks[e].item()),
-            "prediction_fallbacks": int(acc.prediction_fallbacks[e].item()),
-        })
-    return rows
+    return [episode_row(acc.record(e, int(seeds[e]), OUTCOME_NAMES[int(sim.outcome[e])], float(sim.x[e])))
+            for e in range(n)]
 
 
 def _score(item: _Pending, realised: Tensor, planner: Any, bounds: tuple[float, float], brake: float,

@@ -1,9 +1,12 @@
-"""Report figures (matplotlib, Agg, no pyplot state): outcome rates and ADE against control error.
+"""Report figures (matplotlib, Agg, no pyplot state): outcome rates, the other metrics, ADE against control error.
 
 :func:`write_plots` writes
 
-- ``outcomes.png``: collision and success rate per objective, one marker per planner,
-  with 95% Wilson intervals (one panel per metric);
+- ``outcomes.png``: per objective, one marker per planner, the rate of each outcome
+  metric shown in the tables (``rate``/``count`` metrics of :data:`capo.metrics.METRICS`:
+  success rate, collisions) with 95% Wilson intervals, one panel per metric;
+- ``metrics.png``: the same for every ``mean`` metric shown in the tables (speed, jerk,
+  ADE, control error, planner time) with 95% normal intervals, one panel per metric;
 - ``ade_vs_control_error.png``: per planner, each objective's mean ADE against its mean
   control error with 95% normal error bars, labelled by objective.
 """
@@ -12,12 +15,14 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from capo.report import Report, RowSummary, objective_info
+from capo.metrics import METRICS, Metric
+from capo.report import Report, objective_info
 
 _Z95 = 1.959963984540054
 
@@ -33,71 +38,96 @@ def wilson_interval(k: int, n: int, z: float = _Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _hits(row: RowSummary, metric: str) -> int:
-    # summarize() gives collisions as a count and success as a percentage.
-    s = row.summary
-    return int(s["collisions"]) if metric == "collisions" else int(round(float(s["success_rate"]) * row.episodes / 100))
-
-
 def _new_figure(width: float, height: float) -> Figure:
     fig = Figure(figsize=(width, height), layout="constrained")
     FigureCanvasAgg(fig)  # attach the Agg canvas without touching pyplot's global backend
     return fig
 
 
-def _outcomes_plot(report: Report, path: Path) -> None:
+def _outcome_metrics() -> tuple[Metric, ...]:
+    return tuple(m for m in METRICS.table() if m.aggregate in ("rate", "count"))
+
+
+def _mean_metrics() -> tuple[Metric, ...]:
+    return tuple(m for m in METRICS.table() if m.aggregate == "mean")
+
+
+def _axis_title(metric: Metric, rate: bool = False) -> str:
+    if rate:
+        name = f"{metric.outcome.capitalize()} rate" if metric.outcome else metric.label
+        return f"{name} (%) {metric.arrow}".rstrip()
+    return f"{metric.label} {metric.arrow}".rstrip()
+
+
+def _point(report: Report, planner: str, obj: str, metric: Metric) -> tuple[float, float, float] | None:
+    """(value, lower and upper error) of one objective's marker, or None without a finite value."""
+    row = report.row(planner, obj)
+    if row is None:
+        return None
+    if metric.aggregate in ("rate", "count"):
+        k, n = metric.hits(row.summary, row.episodes), row.episodes
+        a, b = wilson_interval(k, n)
+        # Rounding can put a Wilson bound a hair past the estimate at 0 or n hits.
+        return 100 * k / n, max(0.0, 100 * (k / n - a)), max(0.0, 100 * (b - k / n))
+    v, se = float(row.summary.get(metric.name, float("nan"))), float(row.summary.get(metric.name + "_se", 0.0))
+    if not math.isfinite(v):
+        return None
+    half = _Z95 * se if math.isfinite(se) else 0.0
+    return v, half, half
+
+
+def _per_objective_plot(report: Report, metrics: Sequence[Metric], path: Path, title: str) -> None:
+    """One panel per metric: each objective's value, one marker per planner, with error bars."""
     objectives = report.objectives
     planners = report.planners
-    fig = _new_figure(max(6.0, 0.9 * len(objectives) + 2.5), 7.0)
-    axes = fig.subplots(2, 1, sharex=True)
+    fig = _new_figure(max(6.0, 0.9 * len(objectives) + 2.5), 3.5 * len(metrics))
+    axes = fig.subplots(len(metrics), 1, sharex=True, squeeze=False)[:, 0]
     width = 0.8 / max(1, len(planners))
-    panels = ((axes[0], "collisions", "Collision rate (%) ↓"), (axes[1], "success", "Success rate (%) ↑"))
-    for ax, metric, title in panels:
+    for ax, metric in zip(axes, metrics):
+        rate = metric.aggregate in ("rate", "count")
         for j, planner in enumerate(planners):
             xs, ys, lo, hi = [], [], [], []
             for i, obj in enumerate(objectives):
-                row = report.row(planner, obj)
-                if row is None:
+                p = _point(report, planner, obj, metric)
+                if p is None:
                     continue
-                k, n = _hits(row, metric), row.episodes
-                a, b = wilson_interval(k, n)
                 xs.append(i - 0.4 + width * (j + 0.5))
-                ys.append(100 * k / n)
-                # Rounding can put a Wilson bound a hair past the estimate at 0 or n hits.
-                lo.append(max(0.0, 100 * (k / n - a)))
-                hi.append(max(0.0, 100 * (b - k / n)))
+                ys.append(p[0])
+                lo.append(p[1])
+                hi.append(p[2])
             ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o", capsize=3, label=planner)
-        ax.set_ylabel(title)
+        ax.set_ylabel(_axis_title(metric, rate))
         ax.grid(axis="y", alpha=0.3)
         for i, obj in enumerate(objectives):
             if not objective_info(obj).ranked:
                 ax.axvspan(i - 0.5, i + 0.5, color="0.92", zorder=0)  # shade reference predictors
     axes[0].legend(title="planner", fontsize="small")
-    axes[1].set_xticks(range(len(objectives)), [objective_info(o).label for o in objectives],
-                       rotation=30, ha="right")
-    axes[0].set_title("Closed-loop outcomes, 95% Wilson intervals (shaded: reference predictors)")
+    axes[-1].set_xticks(range(len(objectives)), [objective_info(o).label for o in objectives],
+                        rotation=30, ha="right")
+    axes[0].set_title(title)
     fig.savefig(path, dpi=120)
 
 
 def _ade_control_plot(report: Report, path: Path) -> None:
     planners = report.planners
+    x_metric, y_metric = METRICS["control_error"], METRICS["ade"]
     fig = _new_figure(5.0 * len(planners), 4.5)
     axes = fig.subplots(1, len(planners), squeeze=False)[0]
     for ax, planner in zip(axes, planners):
         for row in report.rows[planner]:
             s = row.summary
-            x, y = float(s["control_error"]), float(s["ade"])
+            x, y = float(s[x_metric.name]), float(s[y_metric.name])
             if not (math.isfinite(x) and math.isfinite(y)):
                 continue  # e.g. a predictor without ADE
-            xe, ye = (_Z95 * float(s[k + "_se"]) for k in ("control_error", "ade"))
+            xe, ye = (_Z95 * float(s[m.name + "_se"]) for m in (x_metric, y_metric))
             info = row.info
             ax.errorbar(x, y, xerr=xe if math.isfinite(xe) else None, yerr=ye if math.isfinite(ye) else None,
                         fmt="s" if not info.ranked else "o", capsize=2,
                         color="tab:green" if info.group == "ours" else ("0.4" if not info.ranked else "tab:blue"))
             ax.annotate(info.label, (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_title(f"{planner}")
-        ax.set_xlabel("Control error |π(y) − π(ŷ)| (m/s²)")
-        ax.set_ylabel("ADE (m)")
+        ax.set_xlabel(f"{x_metric.label} |π(y) − π(ŷ)| ({x_metric.unit})")
+        ax.set_ylabel(y_metric.label)
         ax.grid(alpha=0.3)
     fig.suptitle("ADE against control error (mean ± 95% normal interval; green: ours, grey: reference)")
     fig.savefig(path, dpi=120)
@@ -109,7 +139,15 @@ def write_plots(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
         return []
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "outcomes.png", out / "ade_vs_control_error.png"]
-    _outcomes_plot(report, paths[0])
-    _ade_control_plot(report, paths[1])
+    paths = []
+    for name, metrics, title in (
+            ("outcomes.png", _outcome_metrics(),
+             "Closed-loop outcomes, 95% Wilson intervals (shaded: reference predictors)"),
+            ("metrics.png", _mean_metrics(), "Closed-loop metrics, mean ± 95% normal interval (shaded: reference)")):
+        if metrics:
+            paths.append(out / name)
+            _per_objective_plot(report, metrics, paths[-1], title)
+    if "control_error" in METRICS and "ade" in METRICS:
+        paths.append(out / "ade_vs_control_error.png")
+        _ade_control_plot(report, paths[-1])
     return paths

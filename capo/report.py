@@ -6,7 +6,8 @@ reference objective (``nll``, the paper's R2P2 Gain_y) on the *same* test episod
 episodes are paired by (training seed, episode seed), which the grid's common random
 numbers make identical scenes. For each pair set it reports the difference in
 collision and success rate with a paired bootstrap CI and an exact McNemar test
-(:mod:`capo.stats`).
+(:mod:`capo.stats`). The columns, their order, units, precision and ranking
+direction come from :data:`capo.metrics.METRICS`.
 
 Renderers: :func:`to_markdown`, :func:`to_latex`, :func:`to_csv`, :func:`to_json`,
 :func:`to_terminal` (rich), and :func:`write_tables` for all four files.
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from capo.metrics import summarize
+from capo.metrics import METRICS, Metric, summarize
 from capo.stats import PairedTest, paired_test
 
 REFERENCE_OBJECTIVE = "nll"
@@ -80,29 +81,6 @@ def objective_info(name: str) -> ObjectiveInfo:
 def _order_key(name: str) -> tuple[int, str]:
     names = [o.name for o in KNOWN_OBJECTIVES]
     return (names.index(name), "") if name in _KNOWN else (len(names), name)
-
-
-@dataclass(frozen=True)
-class Column:
-    """One Table III column: a summarize() key, its titles, direction and display precision."""
-
-    key: str
-    title: str
-    latex: str
-    higher_is_better: bool
-    digits: int
-    se_digits: int
-    unit: str = ""
-
-
-COLUMNS: tuple[Column, ...] = (
-    Column("success_rate", "Success Rate ↑", r"Success Rate $\uparrow$", True, 1, 1, "%"),
-    Column("collisions", "Collisions ↓", r"Collisions $\downarrow$", False, 0, 1),
-    Column("speed", "Speed (m/s) ↑", r"Speed (m/s) $\uparrow$", True, 2, 3),
-    Column("jerk", "Jerk (m/s^3) ↓", r"Jerk (m/s$^{3}$) $\downarrow$", False, 2, 3),
-    Column("ade", "ADE (m) ↓", r"ADE (m) $\downarrow$", False, 2, 3),
-    Column("control_error", "Control Error ↓", r"Control Error $\downarrow$", False, 2, 3),
-)
 
 
 @dataclass(frozen=True)
@@ -240,26 +218,31 @@ def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]
 # -- ranking -------------------------------------------------------------------------------
 
 
-def _rank_value(row: RowSummary, col: Column) -> float:
-    """The value ranked for a column: as displayed (rounded), collisions as a rate."""
-    v = float(row.summary[col.key])
-    if col.key == "collisions":
+def _rank_value(row: RowSummary, metric: Metric) -> float:
+    """The value ranked for a metric: as displayed (rounded), a count as a rate of the row's episodes."""
+    v = float(row.summary[metric.name])
+    if metric.aggregate == "count":
         return v / row.episodes
-    return round(v, col.digits) if math.isfinite(v) else v
+    return round(v, metric.digits) if math.isfinite(v) else v
 
 
-def column_ranks(rows: Sequence[RowSummary], col: Column) -> dict[str, int]:
-    """objective -> 1 (best), 2 (second) or 0; ties share a rank; reference rows are skipped."""
-    values = {r.objective: _rank_value(r, col) for r in rows if r.info.ranked}
-    finite = sorted({v for v in values.values() if math.isfinite(v)}, reverse=col.higher_is_better)
+def column_ranks(rows: Sequence[RowSummary], metric: Metric) -> dict[str, int]:
+    """objective -> 1 (best), 2 (second) or 0; ties share a rank; reference rows are skipped.
+
+    Empty for a metric that is not ranked (:attr:`capo.metrics.Metric.ranked`).
+    """
+    if not metric.ranked:
+        return {}
+    values = {r.objective: _rank_value(r, metric) for r in rows if r.info.ranked}
+    finite = sorted({v for v in values.values() if math.isfinite(v)}, reverse=bool(metric.higher_is_better))
     place = {v: i + 1 for i, v in enumerate(finite[:2])}
     return {o: place.get(v, 0) for o, v in values.items()}
 
 
 def ranks(report: Report, planner: str) -> dict[str, dict[str, int]]:
-    """objective -> column key -> rank (1 bold, 2 underlined, 0 plain) for one planner's table."""
+    """objective -> metric name -> rank (1 bold, 2 underlined, 0 plain) for one planner's ranked columns."""
     rows = report.rows[planner]
-    per_col = {col.key: column_ranks(rows, col) for col in COLUMNS}
+    per_col = {m.name: column_ranks(rows, m) for m in METRICS.table() if m.ranked}
     return {r.objective: {k: per_col[k].get(r.objective, 0) for k in per_col} for r in rows}
 
 
@@ -281,14 +264,18 @@ class _Table:
     lines: tuple[tuple[_Cell, ...] | str, ...]  # a str line starts a section (its heading, maybe "")
 
 
-def _num(x: float, digits: int) -> str:
-    return "n/a" if not math.isfinite(x) else f"{x:.{digits}f}"
+def _value_cell(row: RowSummary, metric: Metric, rank: int) -> _Cell:
+    """A summary value (± its standard error when finite); ``n/a`` for a missing or NaN value."""
+    v = row.summary.get(metric.name, float("nan"))
+    se = row.summary.get(metric.name + "_se", float("nan")) if metric.has_se else float("nan")
+    return _Cell(metric.format(v), metric.format(se, se=True) if math.isfinite(se) else "", rank)
 
 
-def _value_cell(row: RowSummary, col: Column, rank: int) -> _Cell:
-    v, se = float(row.summary[col.key]), float(row.summary[col.key + "_se"])
-    text = _num(v, col.digits) + (col.unit if math.isfinite(v) else "")
-    return _Cell(text, _num(se, col.se_digits) if math.isfinite(se) else "", rank)
+def _title_cell(metric: Metric) -> _Cell:
+    """A column header: the metric's label and the arrow of its preferred direction."""
+    arrow = {"↑": r" $\uparrow$", "↓": r" $\downarrow$"}.get(metric.arrow, "")
+    latex = metric.latex if metric.latex is not None else latex_escape(metric.label)
+    return _Cell(f"{metric.label} {metric.arrow}".rstrip(), tex=latex + arrow)
 
 
 def _label_cell(objective: str) -> _Cell:
@@ -298,6 +285,7 @@ def _label_cell(objective: str) -> _Cell:
 
 def _planner_table(report: Report, planner: str) -> _Table:
     rk = ranks(report, planner)
+    columns = METRICS.table()
     lines: list[tuple[_Cell, ...] | str] = []
     group = None
     for row in report.rows[planner]:
@@ -305,21 +293,25 @@ def _planner_table(report: Report, planner: str) -> _Table:
             group = row.info.group
             lines.append(_SECTION_TITLES[group])
         lines.append((_label_cell(row.objective),
-                      *(_value_cell(row, col, rk[row.objective][col.key]) for col in COLUMNS)))
-    header = (_Cell("Predictive Model"), *(_Cell(c.title, tex=c.latex) for c in COLUMNS))
+                      *(_value_cell(row, m, rk[row.objective].get(m.name, 0)) for m in columns)))
+    header = (_Cell("Predictive Model"), *(_title_cell(m) for m in columns))
     return _Table(f"Planner {planner}", header, tuple(lines))
+
+
+def _matrix_metrics() -> tuple[Metric, ...]:
+    return tuple(m for m in METRICS if m.matrix)
 
 
 def _matrix_tables(report: Report) -> tuple[_Table, ...]:
     header = (_Cell("Objective"), *(_Cell(p) for p in report.planners))
     out = []
-    for col in (COLUMNS[1], COLUMNS[0]):  # collisions, then success rate
+    for metric in _matrix_metrics():
         lines = []
         for obj in report.objectives:
             cells = [report.row(p, obj) for p in report.planners]
-            lines.append((_label_cell(obj), *(_Cell("–", tex="--") if r is None else _value_cell(r, col, 0)
+            lines.append((_label_cell(obj), *(_Cell("–", tex="--") if r is None else _value_cell(r, metric, 0)
                                               for r in cells)))
-        out.append(_Table(f"{col.title.rstrip(' ↑↓')} by planner and objective", header, tuple(lines)))
+        out.append(_Table(f"{metric.label} by planner and objective", header, tuple(lines)))
     return tuple(out)
 
 
@@ -432,9 +424,6 @@ def to_latex(report: Report) -> str:
 
 # -- csv / json ----------------------------------------------------------------------------
 
-_SUMMARY_KEYS = ("episodes", "success_rate", "success_rate_se", "collisions", "collisions_se", "timeouts",
-                 "timeouts_se", "speed", "speed_se", "jerk", "jerk_se", "ade", "ade_se", "fde", "fde_se",
-                 "control_error", "control_error_se", "planner_fallbacks", "prediction_fallbacks")
 _PAIRED_KEYS = ("n_pairs", *(f"{o}_{k}" for o in ("collision", "success")
                              for k in ("diff", "ci_low", "ci_high", "b", "c", "p_value")))
 
@@ -455,7 +444,7 @@ def _flat_rows(report: Report) -> list[dict[str, Any]]:
         for row in report.rows[planner]:
             out.append({"planner": planner, "objective": row.objective, "label": row.info.label,
                         "group": row.info.group, "seeds": " ".join(map(str, row.seeds)),
-                        **{k: row.summary.get(k, float("nan")) for k in _SUMMARY_KEYS},
+                        **{k: row.summary.get(k, float("nan")) for k in METRICS.summary_keys()},
                         **_paired_fields(pcs.get(row.objective))})
     return out
 
@@ -468,7 +457,7 @@ def to_csv(report: Report) -> str:
     """
     buf = io.StringIO()
     rows = _flat_rows(report)
-    fields = ["planner", "objective", "label", "group", "seeds", *_SUMMARY_KEYS, *_PAIRED_KEYS]
+    fields = ["planner", "objective", "label", "group", "seeds", *METRICS.summary_keys(), *_PAIRED_KEYS]
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
@@ -497,9 +486,9 @@ def to_json(report: Report) -> dict[str, Any]:
         rk = ranks(report, planner)
         tables[planner] = {r.objective: {"label": r.info.label, "group": r.info.group, "seeds": list(r.seeds),
                                          **r.summary, "rank": rk[r.objective]} for r in report.rows[planner]}
-    matrix = {key: {obj: {p: (None if report.row(p, obj) is None else report.row(p, obj).summary[key])
-                          for p in report.planners} for obj in report.objectives}
-              for key in ("collisions", "success_rate")}
+    matrix = {m.name: {obj: {p: (None if report.row(p, obj) is None else report.row(p, obj).summary.get(m.name))
+                             for p in report.planners} for obj in report.objectives}
+              for m in _matrix_metrics()}
     paired = {planner: {pc.objective: {"reference": pc.reference, **_paired_fields(pc)}
                         for pc in report.paired[planner]} for planner in report.planners}
     return _json_safe({"reference": report.reference, "level": report.level, "resamples": report.resamples,

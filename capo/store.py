@@ -17,13 +17,16 @@ Schema (version :data:`SCHEMA_VERSION`)::
          status in {running, done, failed}, started_at, finished_at, wall_s,
          versions_json, error, attempts)
     episodes(cell_hash, episode_seed, outcome in {success, collision, timeout}, steps,
-             distance, speed, jerk, ade, fde, control_error, planner_fallbacks,
-             prediction_fallbacks; PK(cell_hash, episode_seed))
+             distance, then one column per metric field of capo.metrics.METRICS
+             (speed, jerk, ade, fde, control_error, planner_fallbacks,
+             prediction_fallbacks, planner_ms); PK(cell_hash, episode_seed))
     train_logs(cell_hash, idx, epoch, metrics_json; PK(cell_hash, idx))
     artifacts(cell_hash, kind, path, sha256; PK(cell_hash, kind))
 
 Timestamps are ISO-8601 UTC strings. NaN floats are stored as NULL and read back as
-``float("nan")``.
+``float("nan")``. A metric column the file lacks (a store written before the metric
+existed, or a metric registered since) is added on open with ``ALTER TABLE ADD
+COLUMN``; its old rows read NULL (NaN, or the metric's default).
 
 Example::
 
@@ -49,20 +52,17 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from capo.metrics import BASE_FIELDS, episode_defaults, episode_fields
+
 SCHEMA_VERSION = 1
 DEFAULT_PATH = Path("capo-results") / "results.sqlite"
 STATUSES = ("running", "done", "failed")
 OUTCOMES = ("success", "collision", "timeout")
 VERSIONED_PACKAGES = ("torch", "capo", "casadi", "osqp", "numpy")
 
-# Episode columns after cell_hash, in table order; the type says how to coerce a value.
-EPISODE_COLUMNS: tuple[tuple[str, type], ...] = (
-    ("episode_seed", int), ("outcome", str), ("steps", int), ("distance", float),
-    ("speed", float), ("jerk", float), ("ade", float), ("fde", float),
-    ("control_error", float), ("planner_fallbacks", int), ("prediction_fallbacks", int),
-)
-_EPISODE_TYPES = dict(EPISODE_COLUMNS)
-_FLOAT_COLUMNS = frozenset(name for name, kind in EPISODE_COLUMNS if kind is float)
+# The episode columns after cell_hash are capo.metrics.episode_fields(), read at each call
+# so that a registered metric is stored too; the type says how to coerce a value.
+_BASE_COLUMNS = frozenset(name for name, _ in BASE_FIELDS)
 _RUN_KEYS = ("scenario", "planner", "objective", "seed")
 
 _SCHEMA = f"""
@@ -91,13 +91,6 @@ CREATE TABLE IF NOT EXISTS episodes (
     outcome TEXT NOT NULL CHECK (outcome IN {OUTCOMES!r}),
     steps INTEGER,
     distance REAL,
-    speed REAL,
-    jerk REAL,
-    ade REAL,
-    fde REAL,
-    control_error REAL,
-    planner_fallbacks INTEGER NOT NULL DEFAULT 0,
-    prediction_fallbacks INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (cell_hash, episode_seed)
 );
 CREATE TABLE IF NOT EXISTS train_logs (
@@ -158,9 +151,14 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
-def _to_db(name: str, value: Any) -> Any:
+def _column_sql(name: str, kind: type, default: Any) -> str:
+    """The definition of a metric's episode column (``ALTER TABLE ADD COLUMN`` accepts it)."""
+    sql = f"{name} {'INTEGER' if kind is int else 'REAL' if kind is float else 'TEXT'}"
+    return sql if default is None else f"{sql} NOT NULL DEFAULT {default!r}"
+
+
+def _to_db(kind: type, value: Any) -> Any:
     """One episode value as stored: NaN -> NULL, types coerced so a bad value fails loudly."""
-    kind = _EPISODE_TYPES[name]
     if value is None:
         return None
     if kind is float:
@@ -169,8 +167,10 @@ def _to_db(name: str, value: Any) -> Any:
     return kind(value)
 
 
-def _from_db(name: str, value: Any) -> Any:
-    if name in _FLOAT_COLUMNS:
+def _from_db(kind: type | None, value: Any, default: Any = None) -> Any:
+    if value is None and default is not None:
+        return default
+    if kind is float:
         return float("nan") if value is None else float(value)
     return value
 
@@ -202,6 +202,7 @@ class ResultStore:
         self._conn.row_factory = sqlite3.Row
         self._conn.execute("PRAGMA journal_mode=WAL")
         self._conn.execute("PRAGMA foreign_keys=ON")
+        self._columns: tuple[tuple[str, type], ...] = ()
         self._init_schema()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -215,6 +216,24 @@ class ResultStore:
                 c.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
             elif int(row["value"]) != SCHEMA_VERSION:
                 raise RuntimeError(f"{self.path}: schema version {row['value']}, this capo reads {SCHEMA_VERSION}")
+            self._add_metric_columns(c)
+
+    def _add_metric_columns(self, c: sqlite3.Connection) -> None:
+        """Add the episode columns of metrics the file does not have yet (within a transaction)."""
+        have = {r["name"] for r in c.execute("PRAGMA table_info(episodes)")}
+        defaults = episode_defaults()
+        for name, kind in episode_fields():
+            if name not in have and name not in _BASE_COLUMNS:
+                c.execute(f"ALTER TABLE episodes ADD COLUMN {_column_sql(name, kind, defaults.get(name))}")
+        self._columns = episode_fields()
+
+    def _ensure_columns(self) -> tuple[tuple[str, type], ...]:
+        """The current episode fields, their columns added first if a metric was registered since opening."""
+        fields = episode_fields()
+        if fields != self._columns:
+            with self._transaction() as c:
+                self._add_metric_columns(c)
+        return fields
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
@@ -285,7 +304,8 @@ class ResultStore:
                artifacts: Mapping[str, str | os.PathLike[str]] | None = None, wall_s: float | None = None) -> str:
         """Write a finished cell in one transaction: previous rows replaced, status ``done``.
 
-        ``rows`` are episode dicts (see :data:`EPISODE_COLUMNS`); ``train_log`` one dict
+        ``rows`` are episode dicts (see :func:`capo.metrics.episode_fields`; a missing
+        field is NULL, or the metric's default); ``train_log`` one dict
         per logged epoch (``epoch`` key optional, defaults to the position);
         ``artifacts`` maps a kind (e.g. ``"checkpoint"``) to a file whose SHA-256 the
         store computes. Any exception (a bad row, a duplicate episode seed) rolls the
@@ -293,15 +313,16 @@ class ResultStore:
         """
         # Hash files before taking the write lock: reading a checkpoint may be slow.
         arts = [(kind, os.fspath(Path(p).resolve()), file_sha256(p)) for kind, p in (artifacts or {}).items()]
+        fields, defaults = self._ensure_columns(), episode_defaults()
         with self._transaction() as c:
             h = self._upsert_run(c, config, False, status="done", finished_at=_now(),
                                  wall_s=None if wall_s is None else float(wall_s), error=None)
             self._clear_cell(c, h)
-            names = [name for name, _ in EPISODE_COLUMNS]
+            names = [name for name, _ in fields]
             # A generator: rows are converted inside the transaction, so a bad one rolls back.
             c.executemany(
                 f"INSERT INTO episodes (cell_hash, {', '.join(names)}) VALUES (?{', ?' * len(names)})",
-                ((h, *(_to_db(n, r.get(n, 0 if n.endswith("_fallbacks") else None)) for n in names)) for r in rows),
+                ((h, *(_to_db(kind, r.get(n, defaults.get(n))) for n, kind in fields)) for r in rows),
             )
             c.executemany(
                 "INSERT INTO train_logs (cell_hash, idx, epoch, metrics_json) VALUES (?, ?, ?, ?)",
@@ -355,11 +376,12 @@ class ResultStore:
                 cond, p = _as_filter(column, value)
                 conds.append(cond)
                 params += p
-        names = [name for name, _ in EPISODE_COLUMNS]
+        kinds, defaults = dict(self._ensure_columns()), episode_defaults()
         sql = (f"SELECT r.cell_hash, r.scenario, r.planner, r.objective, r.seed, "
-               f"{', '.join('e.' + n for n in names)} FROM episodes e JOIN runs r USING (cell_hash) "
+               f"{', '.join('e.' + n for n in kinds)} FROM episodes e JOIN runs r USING (cell_hash) "
                f"WHERE {' AND '.join(conds)} ORDER BY r.scenario, r.planner, r.objective, r.seed, e.episode_seed")
-        return [{k: _from_db(k, v) for k, v in dict(r).items()} for r in self._conn.execute(sql, params)]
+        return [{k: _from_db(kinds.get(k), v, defaults.get(k)) for k, v in dict(r).items()}
+                for r in self._conn.execute(sql, params)]
 
     def train_log(self, h: str) -> list[dict[str, Any]]:
         """The cell's training log entries, in logged order."""

@@ -9,7 +9,7 @@ import torch
 
 from capo.batch import SceneBatch
 from capo.evaluate import episode_seeds, run_episodes
-from capo.metrics import open_loop_metrics, summarize
+from capo.metrics import METRICS, episode_fields, open_loop_metrics, summarize
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
 from planners.base import RoadSpec
@@ -19,20 +19,28 @@ from scenarios.jaywalk import jaywalk_config
 
 CFG = jaywalk_config("test", max_time=8.0)  # short episodes keep the tests quick
 KEYS = {"episode_seed", "outcome", "steps", "distance", "speed", "jerk", "ade", "fde", "control_error",
-        "planner_fallbacks", "prediction_fallbacks"}
+        "planner_fallbacks", "prediction_fallbacks", "planner_ms"}
+
+
+def _results(row: dict) -> dict:
+    """A row without its wall-time fields (they vary from run to run)."""
+    return {k: v for k, v in row.items() if not k.endswith("_ms")}
 
 
 def test_rows_have_the_paper_columns():
     rows = run_episodes(CFG, IDMPlanner(), ConstantVelocityPredictor(CFG), episode_seeds(0, 3), k=1)
     assert len(rows) == 3
+    assert {name for name, _ in episode_fields()} == KEYS
     for r in rows:
         assert set(r) == KEYS
+        assert 0 < r["planner_ms"] < 10_000  # ms per planning step: a wall time, positive
         assert r["outcome"] in {"success", "collision", "timeout"}
         assert 0 <= r["speed"] <= CFG.geometry.speed_limit + 1e-4
         assert math.isfinite(r["ade"]) and r["ade"] >= 0 and r["control_error"] >= 0
     s = summarize(rows)
-    for key in ("success_rate", "collisions", "timeouts", "speed", "jerk", "ade", "control_error"):
+    for key in ("success_rate", "collisions", "timeouts", "speed", "jerk", "ade", "control_error", "planner_ms"):
         assert key in s
+    assert tuple(s) == METRICS.summary_keys()
     assert "speed_se" in s and "success_rate_se" in s and s["episodes"] == 3
 
 
@@ -40,7 +48,7 @@ def test_common_random_numbers_and_batch_independence():
     seeds = episode_seeds(1, 3)
     together = run_episodes(CFG, StopperPlanner(), ConstantVelocityPredictor(CFG), seeds, k=1)
     alone = run_episodes(CFG, StopperPlanner(), ConstantVelocityPredictor(CFG), seeds[2:], k=1)
-    assert together[2] == alone[0]
+    assert _results(together[2]) == _results(alone[0])
 
 
 def test_oracle_control_error_is_small_against_itself():

@@ -336,7 +336,59 @@ def test_plots_written(tmp_path: Path) -> None:
     lo, hi = wilson_interval(0, 20)
     assert lo == 0.0 and 0 < hi < 0.2
     paths = write_plots(build_report(_ranked_rows() + _paired_rows()), tmp_path / "plots")
-    assert len(paths) == 2
+    assert [p.name for p in paths] == ["outcomes.png", "metrics.png", "ade_vs_control_error.png"]
     for p in paths:
         assert p.suffix == ".png" and p.stat().st_size > 1000
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# -- the metric table in the store and the report --------------------------------------------
+
+_OLD_EPISODES = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE runs (cell_hash TEXT PRIMARY KEY, scenario TEXT NOT NULL, planner TEXT NOT NULL,
+    objective TEXT NOT NULL, seed INTEGER NOT NULL, config_json TEXT NOT NULL, status TEXT NOT NULL,
+    started_at TEXT, finished_at TEXT, wall_s REAL, versions_json TEXT, error TEXT,
+    attempts INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE episodes (cell_hash TEXT NOT NULL REFERENCES runs(cell_hash), episode_seed INTEGER NOT NULL,
+    outcome TEXT NOT NULL, steps INTEGER, distance REAL, speed REAL, jerk REAL, ade REAL, fde REAL,
+    control_error REAL, planner_fallbacks INTEGER NOT NULL DEFAULT 0,
+    prediction_fallbacks INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (cell_hash, episode_seed));
+INSERT INTO meta VALUES ('schema_version', '1');
+"""
+
+
+def test_store_written_before_planner_ms_still_opens(tmp_path: Path) -> None:
+    """A store from before the planner_ms metric gains its column on open; old rows read NaN."""
+    db = tmp_path / "old.sqlite"
+    con = sqlite3.connect(db)
+    con.executescript(_OLD_EPISODES)
+    cfg = _cfg()
+    con.execute("INSERT INTO runs (cell_hash, scenario, planner, objective, seed, config_json, status) "
+                "VALUES (?, 'jaywalk', 'idm', 'nll', 0, ?, 'done')", (cell_hash(cfg), json.dumps(cfg)))
+    con.execute("INSERT INTO episodes (cell_hash, episode_seed, outcome, steps, distance, speed, jerk, ade, fde, "
+                "control_error) VALUES (?, 0, 'success', 10, 50.0, 5.0, 1.0, 2.0, 3.0, 0.5)", (cell_hash(cfg),))
+    con.commit()
+    con.close()
+    with ResultStore(db) as store:
+        (old,) = store.episodes()
+        assert old["speed"] == 5.0 and old["planner_fallbacks"] == 0 and math.isnan(old["planner_ms"])
+        store.finish(_cfg(objective="cf_max"), [_episode(0, planner_ms=1.5)])
+        assert [r["planner_ms"] for r in store.episodes(objective="cf_max")] == [1.5]
+        report = build_report(store)
+    assert report.row("idm", "nll").summary["planner_ms"] != report.row("idm", "nll").summary["planner_ms"]  # NaN
+    assert report.row("idm", "cf_max").summary["planner_ms"] == 1.5
+
+
+def test_planner_time_is_shown_not_ranked() -> None:
+    rows = [_row("idm", obj, 0, e, "success", planner_ms=ms) for obj, ms in (("nll", 2.0), ("cf_max", 1.0))
+            for e in range(4)]
+    report = build_report(rows)
+    md = to_markdown(report)
+    assert "Planner (ms/step)" in md.splitlines()[4]  # the planner table's header
+    assert _md_line(md, "R2P2 Weight_pik")[-1] == "1.00 ± 0.000"  # shown, never bold: a timing
+    assert "planner_ms" not in ranks(report, "idm")["cf_max"]
+    assert "Planner (ms/step)" in to_latex(report)
+    by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
+    assert float(by_obj["nll"]["planner_ms"]) == 2.0 and "planner_ms_se" in by_obj["nll"]
+    assert to_json(report)["tables"]["idm"]["cf_max"]["planner_ms"] == 1.0
