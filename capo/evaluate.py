@@ -22,7 +22,7 @@ from torch import Tensor
 from capo.batch import SceneBatch
 from capo.metrics import EpisodeRecord, episode_row
 from capo.predictors.base import Predictor, check_futures
-from planners.base import PlannerInput, RoadSpec
+from planners.base import Planner, PlannerInput, RoadSpec, as_planner
 from scenarios.jaywalk import OUTCOME_NAMES, JaywalkConfig, JaywalkSim, Observation
 
 
@@ -53,27 +53,25 @@ class SafePlan:
     fallback: Tensor  # [B] bool
 
 
-def safe_plan(planner: Any, inp: PlannerInput, bounds: tuple[float, float], brake: float) -> SafePlan:
+def safe_plan(planner: Planner, inp: PlannerInput, bounds: tuple[float, float], brake: float) -> SafePlan:
     """Run the planner; an exception, a NaN or a control outside ``bounds`` becomes ``brake``.
 
-    A planner may report its own internal fallbacks (e.g. a failed solve) through an
-    optional ``last_fallbacks`` bool tensor [B]; those are counted too.
+    Scenes the planner answered with its own fallback (``Planner.plan_report``, e.g. a
+    failed solve) are flagged too; their control is the planner's.
     """
     b = inp.batch_size
+    internal = torch.zeros(b, dtype=torch.bool)
     try:
         with torch.no_grad():
-            raw = planner.plan(inp).detach().to(torch.float32).reshape(-1)
-        if raw.shape != (b,):
-            raise ValueError(f"planner returned shape {tuple(raw.shape)}, expected ({b},)")
+            report = as_planner(planner).plan_report(inp)
+        raw = report.control.detach().to(torch.float32).reshape(-1)
+        internal = report.fallback.reshape(-1)
     except Exception:  # noqa: BLE001 - a planner bug must not end the evaluation; it is counted
         raw = torch.full((b,), float("nan"))
     lo, hi = bounds
     invalid = ~torch.isfinite(raw) | (raw < lo - 1e-6) | (raw > hi + 1e-6)
     control = torch.where(invalid, brake, raw)
-    internal = getattr(planner, "last_fallbacks", None)
-    if isinstance(internal, Tensor) and internal.shape == (b,):
-        invalid = invalid | internal.to(torch.bool)
-    return SafePlan(control=control, raw=raw, fallback=invalid)
+    return SafePlan(control=control, raw=raw, fallback=invalid | internal)
 
 
 @dataclass
