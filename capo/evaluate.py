@@ -23,25 +23,31 @@ from capo.batch import SceneBatch
 from capo.metrics import EpisodeRecord, episode_row
 from capo.predictors.base import Predictor, check_futures
 from planners.base import Planner, PlannerInput, RoadSpec, as_planner
-from scenarios.jaywalk import OUTCOME_NAMES, JaywalkConfig, JaywalkSim, Observation
+from scenarios.base import OUTCOME_NAMES, Observation, ScenarioConfig, Simulation
 
 
-def road_spec(cfg: JaywalkConfig) -> RoadSpec:
-    """The planners' view of the scenario geometry."""
-    g = cfg.geometry
-    return RoadSpec(lane_center=g.ego_lane_center, ego_length=g.ego_length, ego_width=g.ego_width,
-                    agent_radius=g.pedestrian_radius, speed_limit=g.speed_limit, dt=g.dt)
+def road_spec(cfg: ScenarioConfig) -> RoadSpec:
+    """The planners' view of the scenario's road."""
+    return RoadSpec(**cfg.road())
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """Test-episode seeds for an evaluation seed: the same list for every cell (common random numbers)."""
-    return [seed * 1_000_003 + i for i in range(episodes)]
+    """Test-episode seeds for an evaluation seed: the same list for every cell (common random numbers).
+
+    They lie in the ``test`` space of :mod:`capo.seeds`, disjoint from every collection seed.
+    """
+    from capo.seeds import episode_list
+
+    return episode_list("test", seed, episodes)
 
 
-def observation_batch(obs: Observation, road: RoadSpec, idx: Tensor) -> SceneBatch:
-    """SceneBatch of the episodes ``idx`` of an observation."""
+def observation_batch(obs: Observation, road: RoadSpec, idx: Tensor, seeds: Tensor | None = None,
+                      step: int = 0) -> SceneBatch:
+    """SceneBatch of the episodes ``idx`` of an observation; ``seeds [E]`` (episode seeds) and
+    ``step`` key the predictors' sampling noise (common random numbers across cells)."""
     return SceneBatch(ego=obs.ego[idx], ego_past=obs.ego_past[idx], agents_past=obs.agents_past[idx],
-                      mask=obs.mask[idx], road=road, sim_state=obs.pedestrians.select(idx))
+                      mask=obs.mask[idx], road=road, sim_state=obs.state.select(idx),
+                      noise_seed=None if seeds is None else seeds[idx], noise_step=step)
 
 
 @dataclass
@@ -130,12 +136,12 @@ class _Accumulator:
 class Recorder(Protocol):
     """Watches a closed-loop run (used to record expert data)."""
 
-    def record(self, sim: JaywalkSim, idx: Tensor, batch: SceneBatch) -> None: ...
+    def record(self, sim: Simulation, idx: Tensor, batch: SceneBatch) -> None: ...
 
-    def finish(self, sim: JaywalkSim) -> None: ...
+    def finish(self, sim: Simulation) -> None: ...
 
 
-def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: Sequence[int], k: int,
+def run_episodes(cfg: ScenarioConfig, planner: Any, predictor: Predictor, seeds: Sequence[int], k: int,
                  on_episode_done: Callable[[int], None] | None = None,
                  recorder: Recorder | None = None) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
@@ -148,9 +154,10 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
     error); all active episodes share one batched call, whose time is divided evenly
     among them.
     """
-    sim = JaywalkSim(cfg, seeds)
+    sim = cfg.simulation(seeds)
     road = road_spec(cfg)
-    n, horizon, dt = len(seeds), cfg.future_steps, cfg.geometry.dt
+    episode_keys = torch.as_tensor(list(seeds), dtype=torch.int64)  # [E] keys of the prediction noise
+    n, horizon, dt = len(seeds), cfg.future_steps, cfg.dt
     acc = _Accumulator(n)
     bounds, brake = (cfg.accel_min, cfg.accel_max), cfg.accel_min
     pending: deque[_Pending] = deque()
@@ -164,7 +171,7 @@ def run_episodes(cfg: JaywalkConfig, planner: Any, predictor: Predictor, seeds: 
     while sim.active.any():
         idx = sim.active.nonzero().squeeze(1)
         obs = sim.observe()
-        batch = observation_batch(obs, road, idx)
+        batch = observation_batch(obs, road, idx, episode_keys, sim.t)
         if recorder is not None:
             recorder.record(sim, idx, batch)
         try:
