@@ -274,6 +274,24 @@ def test_wrong_predictor_names_and_options() -> None:
         build_objective("cf_max", idm, K=10)
 
 
+def test_name_comes_from_the_registry_and_bases_are_shared() -> None:
+    from capo.objectives import CFMaxObjective, CFMeanObjective, CounterfactualObjective, Objective
+    from capo.registry import register_objective
+
+    register_objective("cf_max_copy", CFMaxObjective)
+    try:
+        obj = build_objective("cf_max_copy", make_planner("idm"))
+        assert obj.name == "cf_max_copy" and isinstance(obj, CounterfactualObjective)
+        with pytest.raises(TypeError, match="objective 'cf_max_copy' has no option"):
+            build_objective("cf_max_copy", make_planner("idm"), K=1)
+    finally:
+        OBJECTIVES.unregister("cf_max_copy")
+    assert issubclass(CFMeanObjective, CounterfactualObjective) and not issubclass(CFMeanObjective, CFMaxObjective)
+    assert not hasattr(CFMaxObjective, "name")  # the registry name is the only one
+    with pytest.raises(TypeError, match="abstract"):
+        Objective(make_planner("idm"))
+
+
 @pytest.mark.parametrize("normalize", ["none", "batch_mean", "sum_to_count"])
 def test_weight_normalisation(normalize: str) -> None:
     batch = make_batch(b=4, n=3, t=T, p=P)
