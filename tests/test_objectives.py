@@ -112,7 +112,9 @@ def test_contract(name: str, planner_name: str) -> None:
     moved = sum(float(g.abs().sum()) for g in grads)
     if name in WEIGHTED and planner_name != "stopper":  # the stopper's weights may all be zero on 4 scenes
         assert terms["w_max"] > 0, "the crossing agent should get a weight"
-    if name not in WEIGHTED or terms["w_max"] > 0:
+    # no signal when every weight is zero or every sample gets the true control (the stopper, often)
+    silent = (name in WEIGHTED and terms["w_max"] == 0) or (name == "control_error" and terms["control_error"] == 0)
+    if not silent:
         assert moved > 0, "no gradient reached the model"
 
 
