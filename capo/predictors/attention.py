@@ -6,7 +6,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
@@ -28,17 +27,22 @@ class AttentionConfig:
     ego_position_scale: float = 20.0  # [m] divides ego-centred positions in the inputs
     ego_velocity_scale: float = 20.0  # [m/s] divides ego velocities in the inputs
     accel_scale: float = 5.0  # [m/s^2] divides the ego's last acceleration
-    agent_step_scale: float = 0.1  # [m] unit of the agent decoder's per-step residual displacement
-    ego_step_scale: float = 1.0  # [m] unit of the ego decoder's per-step residual displacement
-    min_std: float = 0.05  # [m] floor of every per-step standard deviation
+    agent_step_scale: float = 0.005  # [m] unit of the agent decoder's per-step acceleration residual
+    # (a second difference, like R2P2's; walking pedestrians: median ~0.001 m, 90 % under 0.011 m)
+    ego_step_scale: float = 0.05  # [m] unit of the ego decoder's (0.05 m per step^2 = 5 m/s^2)
+    min_std: float = 0.002  # [m] floor of every per-step standard deviation
+    log_scale_gain: float = 5.0  # [-] noise = step_scale * exp(gain * output): Adam moves its log by
+    # ~gain * lr per step, so a few hundred steps span the data's range of scales
 
     def __post_init__(self) -> None:
         if self.hidden < 1 or self.heads < 1 or self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be a positive multiple of heads ({self.heads})")
         if self.modes < 1:
             raise ValueError(f"modes must be >= 1, got {self.modes}")
-        if not self.min_std > 0:
-            raise ValueError(f"min_std must be > 0 m, got {self.min_std}")
+        for name in ("min_std", "agent_step_scale", "ego_step_scale", "log_scale_gain", "position_scale",
+                     "velocity_scale", "ego_position_scale", "ego_velocity_scale", "accel_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -61,15 +65,22 @@ class AttentionOutput:
 class MixtureDecoder(nn.Module):
     r"""GRU decoder: context [..., C] -> Gaussian mixture over a [T, 2] trajectory.
 
-    Per mode :math:`j`: :math:`\mu_{j,t} = \text{prior}_t + \Delta \sum_{\tau \le t} d_{j,\tau}`,
-    :math:`\sigma_{j,t} = \sigma_{min} + \Delta \sqrt{\sum_{\tau \le t} \text{softplus}(r_{j,\tau})^2}`
-    (uncertainty grows along the horizon), with :math:`\Delta` the step scale (m).
+    Per mode :math:`j`, a random walk in velocity around the prior (the second-difference
+    structure of R2P2): :math:`\mu_{j,t} = \text{prior}_t + \Delta \sum_{\tau \le t} (t - \tau + 1) d_{j,\tau}`,
+    :math:`\sigma_{j,t} = \sigma_{min} + \Delta \sqrt{\sum_{\tau \le t} (t - \tau + 1)^2 e^{2 g r_{j,\tau}}}`
+    (uncertainty grows along the horizon as a sum of per-step acceleration noises), with
+    :math:`\Delta` the step scale (m per step^2) and :math:`g` the log-scale gain. Zero network
+    outputs give the constant-velocity prior with per-step acceleration std :math:`\Delta`.
     """
 
     def __init__(self, context: int, hidden: int, modes: int, horizon: int, step_scale: float,
-                 min_std: float) -> None:
+                 min_std: float, log_scale_gain: float = 1.0) -> None:
         super().__init__()
         self.modes, self.horizon, self.step_scale, self.min_std = modes, horizon, step_scale, min_std
+        self.log_scale_gain = log_scale_gain
+        lag = torch.arange(horizon)[:, None] - torch.arange(horizon)[None, :] + 1.0  # t - tau + 1
+        lag = torch.where(lag > 0, lag, torch.zeros_like(lag))
+        self.register_buffer("_lag", lag, persistent=False)  # [T, T], lower-triangular
         self.init = nn.Linear(context, hidden)
         self.gru = nn.GRU(context + 1, hidden, batch_first=True)
         self.out = nn.Linear(hidden, modes * 4)
@@ -84,8 +95,10 @@ class MixtureDecoder(nn.Module):
                             tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
         out, _ = self.gru(inputs, torch.tanh(self.init(ctx))[None])  # [M', T, H]
         raw = self.out(out).unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
-        loc = prior.reshape(-1, 1, self.horizon, 2) + self.step_scale * raw[..., :2].cumsum(dim=-2)
-        scale = self.min_std + self.step_scale * F.softplus(raw[..., 2:]).square().cumsum(dim=-2).sqrt()
+        lag = self._lag.to(raw.dtype)
+        loc = prior.reshape(-1, 1, self.horizon, 2) + self.step_scale * (lag @ raw[..., :2])
+        var = lag.square() @ torch.exp(2.0 * self.log_scale_gain * raw[..., 2:])
+        scale = self.min_std + self.step_scale * var.sqrt()
         comp = Independent(Normal(loc.unflatten(0, lead), scale.unflatten(0, lead)), 2)
         return MixtureSameFamily(Categorical(logits=self.logits(ctx).unflatten(0, lead)), comp)
 
@@ -131,7 +144,7 @@ class AttentionPredictor(Predictor):
         self.config = c = AttentionConfig(**options)
         self.seed = seed
         self.dt = scenario.geometry.dt  # [s]
-        self.y_left = scenario.geometry.y_curb_left  # [m]
+        self.geometry = scenario.geometry
         h = c.hidden
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -139,8 +152,14 @@ class AttentionPredictor(Predictor):
             self.agent_encoder = nn.GRU(N_ROAD_FEATURES, h, batch_first=True)
             self.relative = nn.Linear(4, h)  # agent position / velocity relative to the ego
             self.attention = nn.MultiheadAttention(h, c.heads, batch_first=True)
-            self.ego_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.ego_step_scale, c.min_std)
-            self.agent_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.agent_step_scale, c.min_std)
+            self.ego_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.ego_step_scale, c.min_std,
+                                              c.log_scale_gain)
+            self.agent_decoder = MixtureDecoder(h, h, c.modes, self.horizon, c.agent_step_scale, c.min_std,
+                                                c.log_scale_gain)
+            for decoder in (self.ego_decoder, self.agent_decoder):  # start at the prior, unit noise
+                with torch.no_grad():
+                    decoder.out.weight.mul_(0.1)
+                    decoder.out.bias.zero_()
 
     def config_dict(self) -> dict[str, Any]:
         return {"seed": self.seed, **asdict(self.config)}
@@ -150,9 +169,9 @@ class AttentionPredictor(Predictor):
         b, n = batch.mask.shape
         valid = batch.mask
         # Agents: agent-centred pasts, masked agents zeroed.
-        past_rel, origin_y, origin = agent_frames(batch)
-        past_rel, origin_y = past_rel.to(dtype), origin_y.to(dtype)
-        feats = road_features(past_rel, past_rel[..., 0, :], origin_y, dt=self.dt, y_left=self.y_left,
+        past_rel, origin = agent_frames(batch)
+        past_rel, origin = past_rel.to(dtype), origin.to(dtype)
+        feats = road_features(past_rel, past_rel[..., 0, :], origin, dt=self.dt, geometry=self.geometry,
                               position_scale=c.position_scale, velocity_scale=c.velocity_scale)
         _, h_agent = self.agent_encoder(feats.flatten(0, 1))
         h_agent = h_agent[0].unflatten(0, (b, n))  # [B, N, H]
@@ -161,7 +180,7 @@ class AttentionPredictor(Predictor):
         ego_past = batch.ego_past.to(dtype)
         ego_now = ego_past[:, -1]  # [B, 2]
         ego_rel = ego_past - ego_now[:, None]
-        ego_feats = road_features(ego_rel, ego_rel[:, 0], ego_now[:, 1], dt=self.dt, y_left=self.y_left,
+        ego_feats = road_features(ego_rel, ego_rel[:, 0], ego_now, dt=self.dt, geometry=self.geometry,
                                   position_scale=c.ego_position_scale, velocity_scale=c.ego_velocity_scale)
         ego_state = batch.ego[:, 1:].to(dtype) / torch.tensor([c.ego_velocity_scale, c.accel_scale], dtype=dtype)
         ego_feats = torch.cat([ego_feats, ego_state[:, None].expand(-1, ego_feats.shape[1], -1)], dim=-1)
@@ -169,7 +188,7 @@ class AttentionPredictor(Predictor):
         h_ego = h_ego[0]  # [B, H]
         # Ego attention over [ego; agents].
         ego_vel = torch.stack([batch.ego[:, 1].to(dtype), torch.zeros_like(ego_now[:, 1])], dim=-1)
-        rel = torch.cat([(origin.to(dtype) - ego_now[:, None]) / c.ego_position_scale,
+        rel = torch.cat([(origin - ego_now[:, None]) / c.ego_position_scale,
                          (vel - ego_vel[:, None]) / c.ego_velocity_scale], dim=-1)  # [B, N, 4]
         rel = torch.where(valid[..., None], rel, torch.zeros_like(rel))
         tokens = torch.cat([h_ego[:, None], h_agent + self.relative(rel)], dim=1)  # [B, 1+N, H]
@@ -182,7 +201,7 @@ class AttentionPredictor(Predictor):
         agent_dist = self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None])
         ego_dist = self.ego_decoder(attended[:, 0], ego_vel[:, None] * steps[:, None])
         return AttentionOutput(agent_dist=agent_dist, ego_dist=ego_dist, alpha=weights[:, 1:],
-                               alpha_ego=weights[:, 0], agent_origin=origin.to(dtype), ego_origin=ego_now)
+                               alpha_ego=weights[:, 0], agent_origin=origin, ego_origin=ego_now)
 
     def log_prob(self, batch: SceneBatch, output: AttentionOutput | None = None) -> Tensor:
         """log q(agents_future) -> [B, N] nats; 0 for masked agents."""

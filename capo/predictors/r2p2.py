@@ -11,49 +11,88 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor
-from scenarios.jaywalk import JaywalkConfig
+from scenarios.jaywalk import JaywalkConfig, RoadGeometry
 
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def road_features(rel: Tensor, prev: Tensor, origin_y: Tensor, *, dt: float, y_left: float,
+def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geometry: RoadGeometry,
                   position_scale: float, velocity_scale: float) -> Tensor:
     """Normalised per-step features of a trajectory in an agent-centred frame.
 
     Arguments:
         rel: [..., L, 2] positions relative to the agent's current position (m).
         prev: [..., 2] the relative position one step before ``rel[..., 0, :]`` (m).
-        origin_y: [...] the agent's current absolute y (m); the right curb is y = 0.
+        origin: [..., 2] the agent's current absolute position (m); the right curb is y = 0.
 
     Returns:
-        [..., L, 6]: relative position, velocity (finite differences), distance to the
-        right curb (y - 0) and to the left curb (y - y_left), each divided by its scale.
+        [..., L, N_ROAD_FEATURES]: relative position and velocity (finite differences),
+        each divided by its scale; the distances to the right curb (y - 0) and to the
+        left curb (y - y_left) divided by ``position_scale``; the proximity to the nearest
+        curb, ``exp(-d / CURB_SCALE)`` (the pedestrians' crossing hazard rises as
+        ``exp(-d / 0.5 m)``); the on-road indicator ``tanh(depth / CURB_SCALE)``, with depth the
+        distance into the road from the nearer curb (negative on a sidewalk), which separates
+        crossers from walkers; the signed x offset to the nearest shop door divided by half
+        the door spacing, in [-1, 1); and the door proximity ``exp(-|dx| / DOOR_SCALE)``
+        (pedestrians pause within 1 m of a door).
     """
     full = torch.cat([prev[..., None, :], rel], dim=-2)
     vel = full.diff(dim=-2) / dt  # [..., L, 2] m/s
-    y = rel[..., 1] + origin_y[..., None]
+    x = rel[..., 0] + origin[..., None, 0]
+    y = rel[..., 1] + origin[..., None, 1]
+    y_left = geometry.y_curb_left
+    curb = torch.minimum(y.abs(), (y - y_left).abs())  # [m] to the nearest curb
+    depth = torch.minimum(y, y_left - y)  # [m] into the road (negative on a sidewalk)
+    half = 0.5 * geometry.shop_spacing
+    door = torch.remainder(x - (geometry.x_min + geometry.shop_offset) + half, geometry.shop_spacing) - half
     return torch.cat([rel / position_scale, vel / velocity_scale, (y / position_scale)[..., None],
-                      ((y - y_left) / position_scale)[..., None]], dim=-1)
+                      ((y - y_left) / position_scale)[..., None], torch.exp(-curb / CURB_SCALE)[..., None],
+                      torch.tanh(depth / CURB_SCALE)[..., None],
+                      (door / half)[..., None], torch.exp(-door.abs() / DOOR_SCALE)[..., None]], dim=-1)
 
 
-N_ROAD_FEATURES = 6
+N_ROAD_FEATURES = 10
+CURB_SCALE = 0.5  # [m] length scale of the curb-proximity feature
+DOOR_SCALE = 1.0  # [m] length scale of the door-proximity feature
 
 
-def agent_frames(batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor]:
+def expm2(s: Tensor) -> Tensor:
+    r"""Matrix exponential of [..., 2, 2] matrices in closed form (cheaper than ``matrix_exp``).
+
+    With :math:`\mu = \operatorname{tr}(s)/2`, :math:`N = s - \mu I` and :math:`x = -\det N`
+    (so :math:`N^2 = x I`): :math:`e^s = e^\mu (C(x) I + S(x) N)` with
+    :math:`C(x) = \cosh\sqrt{x}`, :math:`S(x) = \sinh\sqrt{x} / \sqrt{x}` (their analytic
+    continuations ``cos`` / ``sin`` for x < 0, and Taylor series near 0, so gradients stay finite).
+    """
+    a, b, c, d = s[..., 0, 0], s[..., 0, 1], s[..., 1, 0], s[..., 1, 1]
+    mu, half = 0.5 * (a + d), 0.5 * (a - d)
+    x = half * half + b * c
+    small = x.abs() < 1e-4
+    r = torch.where(small, torch.ones_like(x), x.abs()).sqrt()
+    pos = x > 0
+    cosine = torch.where(pos, torch.cosh(r), torch.cos(r))
+    sine = torch.where(pos, torch.sinh(r), torch.sin(r)) / r
+    cosine = torch.where(small, 1.0 + x / 2.0 + x * x / 24.0, cosine)
+    sine = torch.where(small, 1.0 + x / 6.0 + x * x / 120.0, sine)
+    e = torch.exp(mu)
+    ec, es = e * cosine, e * sine
+    return torch.stack([torch.stack([ec + es * half, es * b], dim=-1),
+                        torch.stack([es * c, ec - es * half], dim=-1)], dim=-2)
+
+
+def agent_frames(batch: SceneBatch) -> tuple[Tensor, Tensor]:
     """Agent-centred pasts with masked agents neutralised.
 
-    Returns (past_rel [B, N, P, 2], origin_y [B, N], origin [B, N, 2]): pasts relative to the
-    current position, zero for masked agents (their values may be arbitrary); the current
-    y used in features (0 for masked agents); and the absolute origin to which outputs are
-    added (the current position, non-finite values replaced by 0).
+    Returns (past_rel [B, N, P, 2], origin [B, N, 2]): pasts relative to the current
+    position, and the current (absolute) position to which outputs are added; both zero
+    for masked agents, whose values may be arbitrary.
     """
     past = batch.agents_past
     now = past[:, :, -1]
     valid = batch.mask
     past_rel = torch.where(valid[:, :, None, None], past - now[:, :, None], torch.zeros_like(past))
-    origin_y = torch.where(valid, now[..., 1], torch.zeros_like(now[..., 1]))
-    origin = now.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
-    return past_rel, origin_y, origin
+    origin = torch.where(valid[..., None], now, torch.zeros_like(now))
+    return past_rel, origin
 
 
 @dataclass(frozen=True)
@@ -61,16 +100,21 @@ class R2P2Config:
     """Options of :class:`R2P2Predictor`."""
 
     hidden: int = 64  # [-] width of the past encoder and the step decoder GRUs
-    init_scale: float = 0.03  # [m] initial per-step std of the second-difference noise
-    # (0.03 m at 10 Hz is ~3 m/s^2 of acceleration noise, ~2.8 m position std at 3 s)
+    init_scale: float = 0.005  # [m] initial per-step std of the second-difference noise
+    # (walking pedestrians: median |second difference| ~0.001 m, 90 % under 0.011 m at 10 Hz;
+    # 0.005 m is ~0.5 m/s^2 of acceleration noise, ~0.5 m position std at 3 s)
+    mean_scale: float = 0.01  # [m] unit of the network's mean second difference m_t
+    log_scale_gain: float = 5.0  # [-] s_t = log(init_scale) I + gain * (network output): lets Adam move
+    # the log-scale by ~gain * lr per step, so a few hundred steps can cover the data's range of scales
     position_scale: float = 5.0  # [m] divides positions in the network inputs
     velocity_scale: float = 2.0  # [m/s] divides velocities in the network inputs
 
     def __post_init__(self) -> None:
         if self.hidden < 1:
             raise ValueError(f"hidden must be >= 1, got {self.hidden}")
-        if not self.init_scale > 0:
-            raise ValueError(f"init_scale must be > 0 m, got {self.init_scale}")
+        for name in ("init_scale", "mean_scale", "log_scale_gain", "position_scale", "velocity_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class R2P2Predictor(Predictor):
@@ -82,15 +126,20 @@ class R2P2Predictor(Predictor):
     with :math:`S_0` the current position and :math:`S_{-1}` the previous one. The mean
     :math:`m_t \in \mathbb{R}^2` and the unconstrained :math:`s_t \in \mathbb{R}^{2 \times 2}`
     come from a GRU decoder whose state starts from a GRU encoding of the agent's past
-    and is fed the generated prefix :math:`S_{<t}` (road-frame features, including the
-    distances to both curbs). The log-density is
+    and is fed the generated prefix :math:`S_{<t}` (road-frame features: position and
+    velocity, distances to both curbs, curb proximity, offset to and proximity of the
+    nearest shop door; see :func:`road_features`). The log-density is
 
     .. math::
         \log q(S) = \sum_t \log \mathcal{N}(z_t; 0, I) - \operatorname{tr} s_t,
 
     since :math:`\log |\det e^{s}| = \operatorname{tr} s`. Agents are independent. The
     model works in each agent's frame (origin at its current position), so absolute
-    x (up to hundreds of metres) never enters the networks.
+    x (up to hundreds of metres) never enters the networks (only its offset to the
+    nearest door). Output units: :math:`m_t` = ``mean_scale`` x (head output),
+    :math:`s_t` = log(``init_scale``) I + ``log_scale_gain`` x (head output), the head
+    starting near zero, so an untrained model is close to a random walk in acceleration
+    with per-step std ``init_scale``. Only valid agents are computed.
 
     References:
         Rhinehart et al., "R2P2: A ReparameteRized Pushforward Policy for Diverse,
@@ -112,19 +161,19 @@ class R2P2Predictor(Predictor):
         self.scenario = scenario
         self.config = R2P2Config(**options)
         self.seed = seed
+        self.geometry = scenario.geometry
         self.dt = scenario.geometry.dt  # [s]
-        self.y_left = scenario.geometry.y_curb_left  # [m]
         h = self.config.hidden
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.encoder = nn.GRU(N_ROAD_FEATURES, h, batch_first=True)
             self.init = nn.Linear(h, h)
             self.decoder = nn.GRU(N_ROAD_FEATURES, h, batch_first=True)
-            self.head = nn.Linear(h, 6)  # [m (2), s (2x2, row-major)]
+            self.head = nn.Linear(h, 6)  # [m (2), s (2x2, row-major)], in the units above
             with torch.no_grad():
                 self.head.weight.mul_(0.1)
                 self.head.bias.zero_()
-                self.head.bias[[2, 5]] = math.log(self.config.init_scale)
+        self.register_buffer("_s0", math.log(self.config.init_scale) * torch.eye(2), persistent=False)
 
     def config_dict(self) -> dict[str, Any]:
         return {"seed": self.seed, **asdict(self.config)}
@@ -135,58 +184,72 @@ class R2P2Predictor(Predictor):
 
         Zeroes the output layer's weights and writes the biases; default m = 0, s = 0.
         """
+        c = self.config
         m = torch.zeros(2) if m is None else torch.as_tensor(m, dtype=torch.float32)
         s = torch.zeros(2, 2) if s is None else torch.as_tensor(s, dtype=torch.float32)
         self.head.weight.zero_()
-        self.head.bias.copy_(torch.cat([m.reshape(2), s.reshape(4)]))
+        self.head.bias.copy_(torch.cat([m.reshape(2) / c.mean_scale, ((s - self._s0) / c.log_scale_gain).reshape(4)]))
 
     # --- internals -------------------------------------------------------------------
 
-    def _features(self, rel: Tensor, prev: Tensor, origin_y: Tensor) -> Tensor:
+    def _features(self, rel: Tensor, prev: Tensor, origin: Tensor) -> Tensor:
         c = self.config
-        return road_features(rel, prev, origin_y, dt=self.dt, y_left=self.y_left,
+        return road_features(rel, prev, origin, dt=self.dt, geometry=self.geometry,
                              position_scale=c.position_scale, velocity_scale=c.velocity_scale)
 
     def _encode(self, batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """-> (h0 [1, B*N, H], S_-1 relative [B*N, 2], origin_y [B*N], origin [B, N, 2])."""
+        """Valid agents only: -> (index [V] into the flattened B*N, h0 [1, V, H], S_-1 relative [V, 2],
+        origin [V, 2])."""
         dtype = self.head.weight.dtype
-        past_rel, origin_y, origin = agent_frames(batch)
-        past_rel, origin_y = past_rel.to(dtype).flatten(0, 1), origin_y.to(dtype).flatten()
-        feats = self._features(past_rel, past_rel[:, 0], origin_y)  # [BN, P, 6]
+        past_rel, origin = agent_frames(batch)
+        index = batch.mask.flatten().nonzero().squeeze(1)
+        past_rel = past_rel.to(dtype).flatten(0, 1)[index]  # [V, P, 2]
+        origin = origin.to(dtype).flatten(0, 1)[index]  # [V, 2]
+        feats = self._features(past_rel, past_rel[:, 0], origin)  # [V, P, F]
         _, h = self.encoder(feats)
-        h0 = torch.tanh(self.init(h))  # [1, BN, H]
+        h0 = torch.tanh(self.init(h))  # [1, V, H]
         prev = past_rel[:, -2] if past_rel.shape[1] > 1 else past_rel[:, -1]
-        return h0, prev, origin_y, origin
+        return index, h0, prev, origin
 
     def _head(self, out: Tensor) -> tuple[Tensor, Tensor]:
-        """[..., H] -> (m [..., 2], s [..., 2, 2])."""
+        """[..., H] -> (m [..., 2] m, s [..., 2, 2])."""
+        c = self.config
         raw = self.head(out)
-        return raw[..., :2], raw[..., 2:].unflatten(-1, (2, 2))
+        return c.mean_scale * raw[..., :2], self._s0 + c.log_scale_gain * raw[..., 2:].unflatten(-1, (2, 2))
 
-    # --- public API ------------------------------------------------------------------
+    @staticmethod
+    def _scatter(values: Tensor, index: Tensor, b: int, n: int, fill: Tensor | None = None) -> Tensor:
+        """[V, ...] valid-agent values -> [B, N, ...], ``fill`` [B, N, ...] (default 0) for masked agents."""
+        out = torch.zeros(b * n, *values.shape[1:], dtype=values.dtype) if fill is None else fill.flatten(0, 1)
+        return out.index_copy(0, index, values).unflatten(0, (b, n))
 
-    def _teacher_forced(self, batch: SceneBatch, futures: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """futures [B, N, K, T, 2] -> (m, second differences S_t - 2S_{t-1} + S_{t-2}, s)."""
-        b, n, k, t = futures.shape[:4]
-        h0, prev, origin_y, origin = self._encode(batch)
-        rel = futures.to(h0.dtype) - origin[:, :, None, None].to(h0.dtype)
-        rel = torch.where(batch.mask[:, :, None, None, None], rel, torch.zeros_like(rel)).flatten(0, 2)  # [BNK,T,2]
+    def _teacher_forced(self, batch: SceneBatch, futures: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """futures [B, N, K, T, 2] -> valid agents' (index [V], m, second differences
+        S_t - 2S_{t-1} + S_{t-2}, s), each [V, K, T, ...]."""
+        k = futures.shape[2]
+        index, h0, prev, origin = self._encode(batch)
+        rel = futures.to(h0.dtype).flatten(0, 1)[index] - origin[:, None, None]  # [V, K, T, 2]
+        rel = rel.flatten(0, 1)  # [VK, T, 2]
         prev = prev.repeat_interleave(k, 0)  # S_-1
         inputs = torch.cat([torch.zeros_like(rel[:, :1]), rel[:, :-1]], dim=1)  # S_0 .. S_{T-1}
-        feats = self._features(inputs, prev, origin_y.repeat_interleave(k, 0))
+        feats = self._features(inputs, prev, origin.repeat_interleave(k, 0))
         out, _ = self.decoder(feats, h0.repeat_interleave(k, 1))
         m, s = self._head(out)
         seq = torch.cat([prev[:, None], inputs[:, :1], rel], dim=1)  # S_-1 .. S_T
         accel = seq[:, 2:] - 2 * seq[:, 1:-1] + seq[:, :-2]
-        return tuple(x.unflatten(0, (b, n, k)) for x in (m, accel, s))  # type: ignore[return-value]
+        v = index.shape[0]
+        return (index, *(x.unflatten(0, (v, k)) for x in (m, accel, s)))  # type: ignore[return-value]
+
+    # --- public API ------------------------------------------------------------------
 
     def flow_params(self, batch: SceneBatch, futures: Tensor) -> tuple[Tensor, Tensor]:
         """Teacher-forced ``(m [B, N, K, T, 2], s [B, N, K, T, 2, 2])`` given futures [B, N, K, T, 2].
 
-        ``m[..., 0, :]`` and ``s[..., 0, :, :]`` depend on the past only.
+        ``m[..., 0, :]`` and ``s[..., 0, :, :]`` depend on the past only; zero for masked agents.
         """
-        m, _, s = self._teacher_forced(batch, futures)
-        return m, s
+        b, n = batch.mask.shape
+        index, m, _, s = self._teacher_forced(batch, futures)
+        return self._scatter(m, index, b, n), self._scatter(s, index, b, n)
 
     def log_prob_futures(self, batch: SceneBatch, futures: Tensor) -> Tensor:
         """log q of futures [B, N, K, T, 2] (absolute, m) -> [B, N, K] nats; 0 for masked agents.
@@ -194,11 +257,12 @@ class R2P2Predictor(Predictor):
         Inverts the recursion under teacher forcing: z_t = expm(-s_t)(S_t - 2S_{t-1} + S_{t-2} - m_t).
         For score-function gradients pass detached samples.
         """
-        m, accel, s = self._teacher_forced(batch, futures)
-        z = (torch.linalg.matrix_exp(-s) @ (accel - m)[..., None])[..., 0]
-        trace = s.diagonal(dim1=-2, dim2=-1).sum(-1)  # [B, N, K, T]
+        b, n = batch.mask.shape
+        index, m, accel, s = self._teacher_forced(batch, futures)
+        z = (expm2(-s) @ (accel - m)[..., None])[..., 0]
+        trace = s.diagonal(dim1=-2, dim2=-1).sum(-1)  # [V, K, T]
         logq = (-0.5 * z.square().sum(-1) - LOG_2PI - trace).sum(-1)
-        return torch.where(batch.mask[:, :, None], logq, torch.zeros_like(logq))
+        return self._scatter(logq, index, b, n)
 
     def log_prob(self, batch: SceneBatch) -> Tensor:
         """log q(agents_future) -> [B, N] nats; 0 for masked agents."""
@@ -210,27 +274,35 @@ class R2P2Predictor(Predictor):
         """Reparameterised samples [B, N, K, T, 2] (absolute, m) and their log q [B, N, K].
 
         ``logq`` is evaluated along the sampling path, so it carries pathwise gradients
-        through the samples as well; it is 0 for masked agents. Uses the global RNG.
+        through the samples as well; it is 0 for masked agents, whose samples stay at
+        their (arbitrary) current position. Uses the global RNG: one standard-normal
+        [V * K, T, 2] draw for the V valid agents.
         """
         b, n = batch.mask.shape
-        h0, prev, origin_y, origin = self._encode(batch)
-        h = h0.repeat_interleave(k, 1)
+        index, h0, prev, origin = self._encode(batch)
+        dtype = h0.dtype
+        h = h0[0].repeat_interleave(k, 0)  # [VK, H]
         prev2 = prev.repeat_interleave(k, 0)  # S_{t-2}, relative
         prev1 = torch.zeros_like(prev2)  # S_{t-1}
-        origin_y = origin_y.repeat_interleave(k, 0)
-        z = torch.randn(b * n * k, self.horizon, 2, dtype=h0.dtype)
-        steps, logq = [], torch.zeros(b * n * k, dtype=h0.dtype)
+        origin_k = origin.repeat_interleave(k, 0)
+        z = torch.randn(h.shape[0], self.horizon, 2, dtype=dtype)
+        gru = self.decoder  # stepped with its own weights, one cell call per step
+        weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+        steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
         for t in range(self.horizon):
-            out, h = self.decoder(self._features(prev1[:, None], prev2, origin_y), h)
-            m, s = self._head(out[:, 0])
-            nxt = 2 * prev1 - prev2 + m + (torch.linalg.matrix_exp(s) @ z[:, t, :, None])[..., 0]
-            logq = logq - 0.5 * z[:, t].square().sum(-1) - LOG_2PI - s.diagonal(dim1=-2, dim2=-1).sum(-1)
+            h = torch.gru_cell(self._features(prev1[:, None], prev2, origin_k)[:, 0], h, *weights)
+            m, s = self._head(h)
+            nxt = 2 * prev1 - prev2 + m + (expm2(s) @ z[:, t, :, None])[..., 0]
+            trace = trace + s.diagonal(dim1=-2, dim2=-1).sum(-1)
             steps.append(nxt)
             prev2, prev1 = prev1, nxt
-        rel = torch.stack(steps, dim=1).unflatten(0, (b, n, k))  # [B, N, K, T, 2]
-        samples = rel + origin[:, :, None, None].to(rel.dtype)
-        logq = logq.unflatten(0, (b, n, k))
-        return samples, torch.where(batch.mask[:, :, None], logq, torch.zeros_like(logq))
+        v = index.shape[0]
+        rel = torch.stack(steps, dim=1).unflatten(0, (v, k))  # [V, K, T, 2]
+        logq = (-0.5 * z.square().sum((-2, -1)) - self.horizon * LOG_2PI - trace).unflatten(0, (v, k))
+        now = batch.agents_past[:, :, -1].to(dtype).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
+        fill = now[:, :, None, None].expand(b, n, k, self.horizon, 2).contiguous()
+        samples = self._scatter(rel + origin[:, None, None], index, b, n, fill=fill)
+        return samples, self._scatter(logq, index, b, n)
 
     def sample(self, batch: SceneBatch, k: int) -> Tensor:
         """-> [B, N, K, T, 2] reparameterised futures (absolute, m)."""

@@ -12,12 +12,12 @@ from safetensors.torch import load_file, save_file
 from torch.distributions import MultivariateNormal
 
 from capo.batch import SceneBatch
-from capo.predictors.attention import AttentionPredictor
+from capo.predictors.attention import AttentionPredictor, MixtureDecoder
 from capo.predictors.checkpoint import CheckpointError, load_predictor, save_predictor
-from capo.predictors.r2p2 import R2P2Predictor
+from capo.predictors.r2p2 import N_ROAD_FEATURES, R2P2Predictor, expm2, road_features
 from capo.registry import PREDICTORS, register_predictor
 from planners.base import RoadSpec
-from scenarios.jaywalk import JaywalkConfig
+from scenarios.jaywalk import JaywalkConfig, RoadGeometry
 
 for _name, _cls in (("r2p2", R2P2Predictor), ("attention", AttentionPredictor)):
     if _name not in PREDICTORS.names():
@@ -208,6 +208,58 @@ def test_fully_masked_scene(name: str, batch: SceneBatch) -> None:
 # --- R2P2 ----------------------------------------------------------------------------
 
 
+def test_road_features_curbs_and_doors() -> None:
+    """Curb distances, curb proximity and the signed offset to the nearest shop door."""
+    geo = RoadGeometry()
+    doors = geo.shop_doors()
+    origin = torch.tensor([[float(doors[3]) + 2.0, -1.0], [float(doors[5]) - 7.0, geo.y_curb_left + 0.5]])
+    rel = torch.zeros(2, 1, 2)
+    f = road_features(rel, torch.zeros(2, 2), origin, dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
+    assert f.shape == (2, 1, N_ROAD_FEATURES)
+    assert torch.allclose(f[:, 0, 4], origin[:, 1] / 5.0)  # y - 0 (the right curb)
+    assert torch.allclose(f[:, 0, 5], (origin[:, 1] - geo.y_curb_left) / 5.0)
+    assert torch.allclose(f[:, 0, 6], torch.exp(-torch.tensor([1.0, 0.5]) / 0.5))  # nearest curb
+    assert torch.allclose(f[:, 0, 7], torch.tanh(torch.tensor([-1.0, -0.5]) / 0.5))  # both on a sidewalk
+    half = geo.shop_spacing / 2
+    assert torch.allclose(f[:, 0, 8], torch.tensor([2.0, -7.0]) / half, atol=1e-5)
+    assert torch.allclose(f[:, 0, 9], torch.exp(-torch.tensor([2.0, 7.0])), atol=1e-5)
+    on_road = road_features(rel[:1], torch.zeros(1, 2), torch.tensor([[0.0, 2.0]]), dt=DT, geometry=geo,
+                            position_scale=5.0, velocity_scale=2.0)
+    assert on_road[0, 0, 7] > 0.99
+    # translation along x by one door spacing changes nothing; relative inputs move with rel
+    shifted = origin + torch.tensor([geo.shop_spacing, 0.0])
+    g = road_features(rel, torch.zeros(2, 2), shifted, dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
+    assert torch.allclose(f, g, atol=1e-4)
+
+
+def test_expm2_matches_matrix_exp() -> None:
+    g = torch.Generator().manual_seed(0)
+    s = 1.5 * torch.randn(500, 2, 2, generator=g, dtype=torch.float64)
+    s[:50] *= 1e-3  # near-zero discriminant: the series branch
+    s[50:60] = torch.diag_embed(torch.randn(10, 2, generator=g, dtype=torch.float64))  # diagonal
+    s.requires_grad_(True)
+    a, b = expm2(s), torch.linalg.matrix_exp(s)
+    assert torch.allclose(a, b, atol=1e-9)
+    ga, = torch.autograd.grad(a.sum(), s)
+    gb, = torch.autograd.grad(b.sum(), s)
+    assert torch.isfinite(ga).all() and torch.allclose(ga, gb, atol=1e-8)
+
+
+def test_r2p2_initial_scale() -> None:
+    """Untrained: s_t close to log(init_scale) I and m_t small, so samples are a narrow random walk."""
+    batch = make_batch()
+    model = R2P2Predictor(JaywalkConfig(), seed=0, hidden=16, init_scale=0.004)
+    with torch.no_grad():
+        m, s = model.flow_params(batch, batch.agents_future[:, :, None])
+    valid = batch.mask
+    eye = torch.eye(2)
+    assert (s[valid] - math.log(0.004) * eye).abs().max() < 1.0
+    assert m[valid].abs().max() < 0.01  # [m] per step^2
+    assert (m[~valid] == 0).all() and (s[~valid] == 0).all()
+
+
+
+
 def test_r2p2_first_step_moments(batch: SceneBatch) -> None:
     """S_1 ~ N(2 S_0 - S_-1 + m_1, expm(s_1) expm(s_1)^T)."""
     model = build("r2p2")
@@ -292,6 +344,22 @@ def test_attention_sample_moments(batch: SceneBatch) -> None:
         emp_mean, emp_var = draws.mean(dim=-3), draws.var(dim=-3)
         assert ((emp_mean - mean).abs() < 5 * (var / k).sqrt() + 1e-3).all()
         assert ((emp_var - var).abs() < 0.2 * var).all()
+
+
+def test_attention_decoder_zero_output_is_cv_random_walk() -> None:
+    """Zero network outputs: the mean is the prior, sigma_t = min_std + step * sqrt(sum_tau (t - tau + 1)^2)."""
+    horizon, step, floor = 6, 0.01, 0.002
+    dec = MixtureDecoder(4, 8, 2, horizon, step, floor, log_scale_gain=3.0)
+    with torch.no_grad():
+        dec.out.weight.zero_()
+        dec.out.bias.zero_()
+    prior = torch.randn(3, horizon, 2)
+    dist = dec(torch.randn(3, 4), prior)
+    normal = dist.component_distribution.base_dist
+    assert torch.allclose(normal.loc, prior[:, None].expand(-1, 2, -1, -1))
+    t = torch.arange(1, horizon + 1, dtype=torch.float32)
+    expected = floor + step * (t * (t + 1) * (2 * t + 1) / 6).sqrt()  # sum of squares 1..t
+    assert torch.allclose(normal.scale[0, 0, :, 0], expected)
 
 
 def test_attention_weights(batch: SceneBatch) -> None:
