@@ -1,4 +1,4 @@
-"""The ``capo`` command line: planners, scenarios, eval, render, collect, train, grid, table, plot."""
+"""The ``capo`` command line: planners, scenarios, eval, diagnose, render, collect, train, grid, table, plot."""
 
 from __future__ import annotations
 
@@ -47,6 +47,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(format_summary(args.planner, args.predictor, summary))
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from capo.diagnose import diagnosis_json, format_diagnosis, run_diagnose
+    from capo.grid import load_grid_config
+
+    _require_positive(frames=args.frames)
+    collect = load_grid_config(args.preset, [f"scenario={args.scenario}"]).collect
+    result = run_diagnose(args.planner, args.predictor, frames=args.frames, seed=args.seed, scenario=args.scenario,
+                          root=Path(args.out), collect=collect)
+    print(diagnosis_json(result) if args.json else format_diagnosis(args.planner, args.predictor, result))
     return 0
 
 
@@ -238,6 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_common(p)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("diagnose", help="control-aware open-loop scores of a predictor on held-out test frames")
+    p.add_argument("--planner", required=True)
+    p.add_argument("--predictor", required=True, help="registered name or a .safetensors checkpoint")
+    p.add_argument("--frames", type=int, default=200, help="held-out test-configuration frames")
+    p.add_argument("--seed", type=int, default=0, help="diagnostic-episode seed list")
+    p.add_argument("--preset", default="quick", help="preset whose collect options fit the CV spread")
+    p.add_argument("--out", default="capo-results", help="cache of frames and datasets")
+    p.add_argument("--json", action="store_true", help="print the scores as JSON")
+    _add_common(p, split=False)
+    p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("render", help="write an animated episode (GIF)")
     p.add_argument("--planner", required=True)

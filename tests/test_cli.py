@@ -150,3 +150,14 @@ def test_register_planner_in_process():
             register_planner("stopper_copy", StopperPlanner)
     finally:
         PLANNERS.unregister("stopper_copy")
+
+
+def test_diagnose_json_prints_the_named_keys(tmp_path, capsys):
+    assert main(["diagnose", "--planner", "idm", "--predictor", "constant_velocity", "--frames", "8",
+                 "--preset", "smoke", "--out", str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("nll", "ade", "fde", "min_ade", "phantom_brake_rate", "missed_brake_rate", "weighted_nll",
+                "weighted_ade"):
+        assert key in out
+    assert out["frames"] >= 1 and out["nll"] is not None  # the CV Gaussian was fitted, so it has an NLL
+    assert main(["diagnose", "--planner", "idm", "--predictor", "oracle", "--frames", "0"]) == 2
