@@ -1,20 +1,31 @@
-"""Result tables: the paper's Table III per planner, a planner x objective matrix, paired statistics.
+"""Result tables: the paper's Table III per planner, a planner x objective matrix, paired statistics, the protocol.
 
 :func:`build_report` pools a grid's episode rows per (planner, objective) over training
-seeds with :func:`capo.metrics.summarize`, and compares every objective with the
-reference objective (``nll``, the paper's R2P2 Gain_y) on the *same* test episodes:
-episodes are paired by (training seed, episode seed), which the grid's common random
-numbers make identical scenes. For each pair set it reports the difference in
-collision and success rate with a paired bootstrap CI and an exact McNemar test
-(:mod:`capo.stats`). The columns, their order, units, precision and ranking
-direction come from :data:`capo.metrics.METRICS`.
+seeds with :func:`capo.metrics.summarize`; the ``±`` of every table cell is the
+standard error of the cell's mean over its (training seed, test episode) rows
+*clustered by test episode* (:func:`capo.stats.clustered_se`): every seed replays the
+same test episodes, so its rows are not independent draws. It compares every
+objective (and baseline predictor) with the reference objective (``nll``, the paper's
+R2P2 Gain_y) on the *same* test episodes, which the grid's common random numbers make
+identical scenes: per test episode the difference is averaged over training seeds (a
+baseline, evaluated once, pairs with every seed of the other arm), the interval is a
+two-level cluster bootstrap over episodes and seeds, and the p-value treats episodes as
+the independent units — an exact sign-flip test for collisions, success and timeouts
+(exact McNemar with one seed), a paired t-test for speed (:mod:`capo.stats`).
+
+With the cells' run configs (``runs=``, or read from a :class:`capo.store.ResultStore`)
+the report states the protocol: training budget, batch size, learning rate, start
+(scratch or pretrained), selection rule, K at training, seeds, test episodes per cell
+and K at test. The columns, their order, units, precision and ranking direction come
+from :data:`capo.metrics.METRICS`.
 
 Renderers: :func:`to_markdown`, :func:`to_latex`, :func:`to_csv`, :func:`to_json`,
 :func:`to_terminal` (rich), and :func:`write_tables` for all four files.
 
 Example::
 
-    report = build_report(ResultStore("capo-results/results.sqlite"))
+    with ResultStore("capo-results/results.sqlite") as store:
+        report = build_report(store)  # rows and run configs
     write_tables(report, "capo-results/tables")
     rich.print(to_terminal(report))
 """
@@ -27,15 +38,15 @@ import json
 import math
 import os
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from capo.metrics import METRICS, Metric, summarize
-from capo.stats import PairedTest, paired_test
+from capo.stats import PAIRED_T, SIGN_FLIP, PairedTest, clustered_se, pair_arms, paired_test
 
 REFERENCE_OBJECTIVE = "nll"
 GROUPS = ("baseline", "reference", "ours", "other")
@@ -85,12 +96,21 @@ def _order_key(name: str) -> tuple[int, str]:
 
 @dataclass(frozen=True)
 class RowSummary:
-    """The pooled summary of one (planner, objective): all its training seeds' episodes."""
+    """The pooled summary of one (planner, objective): all its training seeds' episodes.
+
+    ``summary`` is :func:`capo.metrics.summarize` with every ``_se`` replaced by the
+    standard error clustered by test episode. ``test_episodes``: distinct test episodes;
+    ``kind``: ``trained`` or ``baseline`` (a predictor evaluated once, seed-independent);
+    ``protocol``: the cell's settings as text (:data:`PROTOCOL_FIELDS`; empty without run configs).
+    """
 
     planner: str
     objective: str
     seeds: tuple[int, ...]
-    summary: Mapping[str, float | int]  # capo.metrics.summarize output
+    summary: Mapping[str, float | int]
+    test_episodes: int = 0
+    kind: str = "trained"
+    protocol: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def info(self) -> ObjectiveInfo:
@@ -102,15 +122,173 @@ class RowSummary:
 
 
 @dataclass(frozen=True)
+class PairedQuantity:
+    """A quantity compared between paired arms: a binary outcome or a per-episode mean metric."""
+
+    name: str  # key in PairedComparison.tests, CSV / JSON: "collision", "success", "timeout", "speed"
+    metric: str  # the capo.metrics.METRICS entry it reads (its outcome or field)
+    label: str  # as printed in the paired table's header
+    binary: bool
+
+    @property
+    def unit(self) -> str:
+        """Unit of the printed difference: percentage points for a binary outcome, else the metric's."""
+        return "pp" if self.binary else METRICS[self.metric].unit
+
+    @property
+    def scale(self) -> float:
+        return 100.0 if self.binary else 1.0
+
+    @property
+    def digits(self) -> int:
+        return 1 if self.binary else METRICS[self.metric].digits
+
+    def value(self, row: Mapping[str, Any]) -> float:
+        """The row's value: 1.0 / 0.0 for a binary outcome, the metric's field otherwise (NaN when missing)."""
+        m = METRICS[self.metric]
+        if self.binary:
+            return float(row.get(m.field) == m.outcome) if m.outcome is not None else float(bool(row.get(m.field)))
+        v = row.get(m.field)
+        return float("nan") if v is None else float(v)
+
+
+# Compared for every objective against the reference (those whose metric is registered).
+PAIRED_QUANTITIES: tuple[PairedQuantity, ...] = (
+    PairedQuantity("collision", "collisions", "collisions", True),
+    PairedQuantity("success", "success_rate", "success", True),
+    PairedQuantity("timeout", "timeouts", "timeouts", True),
+    PairedQuantity("speed", "speed", "speed", False),
+)
+
+
+def paired_quantities() -> tuple[PairedQuantity, ...]:
+    return tuple(q for q in PAIRED_QUANTITIES if q.metric in METRICS)
+
+
+@dataclass(frozen=True)
 class PairedComparison:
-    """One objective against the reference objective of the same planner and seeds."""
+    """One objective (or baseline) against the reference objective of the same planner.
+
+    ``episodes``/``seeds``/``unpaired``: of the outcome pairing (test episodes kept,
+    training seeds per episode, episodes of either arm dropped for want of a partner).
+    ``tests``: quantity name (:data:`PAIRED_QUANTITIES`) -> :class:`capo.stats.PairedTest`.
+    """
 
     planner: str
     objective: str
     reference: str
-    n_pairs: int
-    collision: PairedTest
-    success: PairedTest
+    episodes: int
+    seeds: int
+    unpaired: int
+    tests: Mapping[str, PairedTest]
+    baseline: bool = False  # the objective is a per-episode arm (a baseline predictor)
+
+    @property
+    def n_pairs(self) -> int:
+        return self.episodes
+
+    @property
+    def collision(self) -> PairedTest | None:
+        return self.tests.get("collision")
+
+    @property
+    def success(self) -> PairedTest | None:
+        return self.tests.get("success")
+
+    @property
+    def timeout(self) -> PairedTest | None:
+        return self.tests.get("timeout")
+
+    @property
+    def speed(self) -> PairedTest | None:
+        return self.tests.get("speed")
+
+
+# The protocol block: key, label. Values are text (see cell_protocol).
+PROTOCOL_FIELDS: tuple[tuple[str, str], ...] = (
+    ("budget", "Training budget"),
+    ("batch_size", "Batch size"),
+    ("lr", "Learning rate"),
+    ("start", "Start"),
+    ("selection", "Selection rule"),
+    ("k_train", "K at training"),
+    ("seeds", "Training seeds"),
+    ("test_episodes", "Test episodes per cell"),
+    ("test_seed", "Test episode seed"),
+    ("k_test_learned", "K at test, learned models"),
+    ("k_test_oracle", "K at test, oracle"),
+)
+_TRAIN_KEYS = ("budget", "batch_size", "lr", "start", "selection", "k_train", "seeds")
+_SELECTION = {"auto": "held-out NLL; held-out control error for objectives whose metric is the control error",
+              "objective": "the objective's held-out metric", "nll": "held-out NLL"}
+
+
+def _budget(train: Mapping[str, Any]) -> str:
+    steps = int(train.get("steps") or 0)
+    if steps > 0:
+        return f"{steps} step{'s' * (steps != 1)}"
+    epochs = train.get("epochs")
+    if epochs is None:
+        return "not recorded"
+    patience = train.get("patience")
+    return (f"{epochs} epoch{'s' * (epochs != 1)}"
+            + (f" at most (early stopping, patience {patience})" if patience is not None else ""))
+
+
+def _start(train: Mapping[str, Any]) -> str:
+    init = str(train.get("init") or "scratch")  # stores before train.init trained from scratch
+    if init == "pretrained":
+        steps = train.get("pretrain_steps")
+        return f"pretrained ({steps} pretraining steps)" if steps is not None else "pretrained"
+    return init
+
+
+def _selection(train: Mapping[str, Any]) -> str:
+    rule = train.get("select_on")
+    if rule is None:
+        return "not recorded"
+    text = f"{rule}: best epoch on {_SELECTION[rule]}" if rule in _SELECTION else str(rule)
+    holdout = train.get("holdout")
+    return text + (f" ({100 * float(holdout):g}% of frames held out)" if holdout is not None else "")
+
+
+def cell_protocol(config: Mapping[str, Any]) -> dict[str, str]:
+    """One cell config's protocol values as text (:data:`PROTOCOL_FIELDS` keys).
+
+    A trained cell (``train`` present) gives every key; a baseline only the test keys.
+    ``train.init`` / ``train.pretrain_steps`` may be absent (older stores): ``scratch``.
+    """
+    out: dict[str, str] = {}
+    train = config.get("train")
+    if isinstance(train, Mapping) and config.get("kind", "trained") != "baseline":
+        if "k" not in train:
+            k_train = "not recorded"
+        else:  # None: each objective keeps its own sample count
+            k_train = "the objective's default" if train["k"] is None else str(train["k"])
+        out.update(budget=_budget(train), batch_size=str(train.get("batch_size", "not recorded")),
+                   lr=f"{train['lr']:g}" if "lr" in train else "not recorded", start=_start(train),
+                   selection=_selection(train), k_train=k_train, seeds=str(config.get("seed", "not recorded")))
+    ev = config.get("eval")
+    if isinstance(ev, Mapping):
+        for key, name in (("test_episodes", "episodes"), ("test_seed", "seed"), ("k_test_learned", "k_learned"),
+                          ("k_test_oracle", "k_oracle")):
+            if name in ev:
+                out[key] = str(ev[name])
+    return out
+
+
+def protocol_of(configs: Iterable[Mapping[str, Any]]) -> dict[str, tuple[str, ...]]:
+    """The distinct protocol values over cell configs (in order of appearance; seeds sorted)."""
+    values: dict[str, list[str]] = {k: [] for k, _ in PROTOCOL_FIELDS}
+    for config in configs:
+        for k, v in cell_protocol(config).items():
+            if v not in values[k]:
+                values[k].append(v)
+    def numeric(v: str) -> tuple[bool, int, str]:
+        return (False, int(v), v) if v.lstrip("-").isdigit() else (True, 0, v)
+
+    values["seeds"].sort(key=numeric)
+    return {k: tuple(v) for k, v in values.items() if v}
 
 
 @dataclass(frozen=True)
@@ -118,7 +296,9 @@ class Report:
     """Everything the renderers show; build it with :func:`build_report`.
 
     ``planners`` are table keys: the planner name, prefixed ``scenario/`` when the rows
-    span several scenarios. ``rows[planner]`` is in display order.
+    span several scenarios. ``rows[planner]`` is in display order. ``protocol``: the
+    distinct values per :data:`PROTOCOL_FIELDS` key over the run configs (None when the
+    report was built without them).
     """
 
     planners: tuple[str, ...]
@@ -129,6 +309,7 @@ class Report:
     level: float = 0.95
     resamples: int = 2000
     bootstrap_seed: int = 0
+    protocol: Mapping[str, tuple[str, ...]] | None = None
 
     def row(self, planner: str, objective: str) -> RowSummary | None:
         return next((r for r in self.rows.get(planner, ()) if r.objective == objective), None)
@@ -139,6 +320,22 @@ class Report:
         return tuple(sorted({r.objective for rs in self.rows.values() for r in rs}, key=_order_key))
 
 
+SE_NOTE = ("± is the standard error of the cell's mean over its (training seed, test episode) rows, clustered by "
+           "test episode (cluster-robust, from per-episode sums; with every seed on every episode: the standard "
+           "deviation of the per-episode means over seeds / sqrt(episodes)); rates in %, counts in episodes.")
+
+
+def paired_note(report: Report) -> str:
+    """How the paired statistics were computed, as printed under their tables."""
+    return (f"Per test episode, d = mean over training seeds of (objective − {report.reference}); a baseline, "
+            f"evaluated once, pairs with every seed. Δ = mean of d (pp for rates, m/s for speed); interval: "
+            f"{int(round(100 * report.level))}% percentile two-level bootstrap resampling test episodes (each with "
+            f"all its seeds) and training seeds, {report.resamples} resamples, seed {report.bootstrap_seed}; "
+            f"p: {SIGN_FLIP} test of the d for collisions, success and timeouts (exact McNemar with one seed), "
+            f"{PAIRED_T}-test of the d for speed. Episodes: paired test episodes; Seeds: training seeds per episode; "
+            f"Unpaired: episodes of either arm dropped for want of a partner.")
+
+
 # -- building ------------------------------------------------------------------------------
 
 
@@ -147,71 +344,153 @@ def _load_rows(source: Any) -> list[Mapping[str, Any]]:
     return list(source.episodes()) if hasattr(source, "episodes") else list(source)
 
 
-def build_report(source: Any, *, scenario: str | None = None, reference: str = REFERENCE_OBJECTIVE,
-                 resamples: int = 2000, level: float = 0.95, seed: int = 0) -> Report:
+def _load_configs(source: Any, runs: Iterable[Mapping[str, Any]] | None) -> list[Mapping[str, Any]] | None:
+    """Cell configs from ``runs`` (store run dicts with ``config``, or configs), else from a store's done runs."""
+    if runs is None:
+        if not hasattr(source, "runs"):
+            return None
+        runs = source.runs(status="done")
+    return [r["config"] if isinstance(r.get("config"), Mapping) else r for r in runs]
+
+
+def _metric_values(metric: Metric, rows: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """Per row the value a metric averages: its 0/1 indicator (rate, count) or its field (mean)."""
+    if metric.aggregate in ("rate", "count"):
+        if metric.outcome is not None:
+            return np.array([r.get(metric.field) == metric.outcome for r in rows], dtype=float)
+        return np.array([bool(r.get(metric.field)) for r in rows], dtype=float)
+    return np.array([np.nan if r.get(metric.field) is None else float(r.get(metric.field)) for r in rows],
+                    dtype=float)
+
+
+def clustered_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, float | int]:
+    """:func:`capo.metrics.summarize` with every ``_se`` clustered by test episode (``episode_seed``)."""
+    out = dict(summarize(rows))
+    episodes = np.array([r["episode_seed"] for r in rows])
+    for m in METRICS:
+        if not m.has_se:
+            continue
+        se = clustered_se(_metric_values(m, rows), episodes)
+        out[m.name + "_se"] = {"rate": 100.0 * se, "count": len(rows) * se}.get(m.aggregate, se)
+    return out
+
+
+def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None, scenario: str | None = None,
+                 reference: str = REFERENCE_OBJECTIVE, resamples: int = 2000, level: float = 0.95,
+                 seed: int = 0) -> Report:
     """Aggregate episode rows (a :class:`capo.store.ResultStore` or an iterable of row dicts).
 
     Each row needs ``planner, objective, seed, episode_seed, outcome`` and the metric
     keys of :func:`capo.metrics.summarize`; ``scenario`` is optional (filtered on when
-    given). ``resamples``/``level``/``seed`` configure the paired bootstrap.
+    given). ``runs``: the cells' run configs for the protocol and the arms' kinds —
+    :meth:`capo.store.ResultStore.runs` dicts (their ``config``) or the config dicts
+    themselves; read from ``source`` when it is a store and ``runs`` is None. Without
+    configs, ``oracle`` and ``constant_velocity`` are taken for baselines.
+    ``resamples``/``level``/``seed`` configure the cluster bootstrap.
     """
     rows = [r for r in _load_rows(source) if scenario is None or r.get("scenario") == scenario]
+    configs = _load_configs(source, runs)
+    if configs is not None and scenario is not None:
+        configs = [c for c in configs if c.get("scenario") == scenario]
     scenarios = {r.get("scenario") for r in rows}
     multi = len(scenarios) > 1
     # With several scenarios, pooling them would mix worlds: key tables by scenario too.
-    key = (lambda r: f"{r.get('scenario')}/{r['planner']}") if multi else (lambda r: str(r["planner"]))
+    def key(r: Mapping[str, Any]) -> str:
+        return f"{r.get('scenario')}/{r['planner']}" if multi else str(r["planner"])
+
     cells: dict[str, dict[str, list[Mapping[str, Any]]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
         cells[key(r)][str(r["objective"])].append(r)
+    cell_configs: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)
+    for c in configs or ():
+        if "planner" in c and "objective" in c:
+            cell_configs[(key(c), str(c["objective"]))].append(c)
+
+    def kind(planner: str, obj: str) -> str:
+        kinds = {str(c["kind"]) for c in cell_configs.get((planner, obj), ()) if "kind" in c}
+        if kinds:
+            return "baseline" if kinds == {"baseline"} else "trained"
+        return "baseline" if objective_info(obj).group == "reference" else "trained"
+
+    def row_protocol(planner: str, obj: str) -> dict[str, str]:
+        return {k: ", ".join(v) for k, v in protocol_of(cell_configs.get((planner, obj), ())).items()}
 
     notes: list[str] = []
     tables: dict[str, tuple[RowSummary, ...]] = {}
     paired: dict[str, tuple[PairedComparison, ...]] = {}
     for planner in sorted(cells):
         by_obj = cells[planner]
+        kinds = {obj: kind(planner, obj) for obj in by_obj}
         tables[planner] = tuple(
-            RowSummary(planner, obj, tuple(sorted({int(r["seed"]) for r in by_obj[obj]})), summarize(by_obj[obj]))
+            RowSummary(planner, obj, tuple(sorted({int(r["seed"]) for r in by_obj[obj]})),
+                       clustered_summary(by_obj[obj]), len({r["episode_seed"] for r in by_obj[obj]}), kinds[obj],
+                       row_protocol(planner, obj))
             for obj in sorted(by_obj, key=_order_key))
         counts = {r.episodes for r in tables[planner] if r.info.ranked}
         if len(counts) > 1:
             notes.append(f"{planner}: rows have different episode counts {sorted(counts)}; "
                          f"collisions are ranked by rate, not count.")
-        paired[planner] = _pair_planner(planner, by_obj, reference, resamples, level, seed, notes)
-    return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed)
+        paired[planner] = _pair_planner(planner, by_obj, kinds, reference, resamples, level, seed, notes)
+    protocol = None if configs is None else protocol_of(configs)
+    if configs is not None and not configs:
+        notes.append("no run configs: the protocol is not recorded.")
+    return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol)
 
 
-def _outcomes(planner: str, objective: str, rows: Sequence[Mapping[str, Any]],
-              notes: list[str]) -> dict[tuple[int, int], str]:
-    """(seed, episode_seed) -> outcome of one cell group's rows."""
-    out = {(int(r["seed"]), int(r["episode_seed"])): str(r["outcome"]) for r in rows}
+def _arm_rows(planner: str, objective: str, rows: Sequence[Mapping[str, Any]],
+              notes: list[str]) -> dict[tuple[int, int], Mapping[str, Any]]:
+    """(seed, episode_seed) -> row of one cell group's rows."""
+    out = {(int(r["seed"]), int(r["episode_seed"])): r for r in rows}
     if len(out) < len(rows):
         notes.append(f"{planner}/{objective}: {len(rows) - len(out)} duplicate (seed, episode_seed) rows; "
                      f"pairing kept the last of each.")
     return out
 
 
-def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]], reference: str,
-                  resamples: int, level: float, seed: int, notes: list[str]) -> tuple[PairedComparison, ...]:
+def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]], kinds: Mapping[str, str],
+                  reference: str, resamples: int, level: float, seed: int,
+                  notes: list[str]) -> tuple[PairedComparison, ...]:
     if reference not in by_obj:
         notes.append(f"{planner}: no {reference} cell, so no paired statistics.")
         return ()
-    ref = _outcomes(planner, reference, by_obj[reference], notes)
+    ref = _arm_rows(planner, reference, by_obj[reference], notes)
+    quantities = paired_quantities()
     out = []
     for obj in sorted(by_obj, key=_order_key):
         if obj == reference:
             continue
-        mine = _outcomes(planner, obj, by_obj[obj], notes)
-        keys = sorted(mine.keys() & ref.keys())
-        if not keys:
-            notes.append(f"{planner}/{obj}: no episode shares (seed, episode_seed) with {reference}; "
-                         f"no paired statistics.")
+        mine = _arm_rows(planner, obj, by_obj[obj], notes)
+        tests: dict[str, PairedTest] = {}
+        outcome_pairing = None
+        for q in quantities:
+            pairing = pair_arms({k: q.value(r) for k, r in mine.items()}, {k: q.value(r) for k, r in ref.items()},
+                                arm_per_seed=kinds[obj] != "baseline", ref_per_seed=kinds[reference] != "baseline")
+            if outcome_pairing is None and q.binary:
+                outcome_pairing = pairing
+            tests[q.name] = paired_test(q.name, pairing.x, pairing.y, binary=q.binary, dropped=pairing.dropped,
+                                        resamples=resamples, level=level, seed=seed)
+        if outcome_pairing is None:  # no binary quantity registered: use the first one's pairing
+            outcome_pairing = pair_arms({k: 0.0 for k in mine}, {k: 0.0 for k in ref},
+                                        arm_per_seed=kinds[obj] != "baseline",
+                                        ref_per_seed=kinds[reference] != "baseline")
+        where = f"{planner}/{obj} vs {reference}"
+        if not outcome_pairing.episodes:
+            notes.append(f"{where}: no test episode in both arms for a common seed; no paired statistics.")
             continue
-        tests = {}
-        for outcome in ("collision", "success"):
-            x = np.array([mine[k] == outcome for k in keys])
-            y = np.array([ref[k] == outcome for k in keys])
-            tests[outcome] = paired_test(outcome, x, y, resamples, level, seed)
-        out.append(PairedComparison(planner, obj, reference, len(keys), tests["collision"], tests["success"]))
+        if outcome_pairing.dropped_seeds:
+            notes.append(f"{where}: training seeds {', '.join(map(str, outcome_pairing.dropped_seeds))} are not in "
+                         f"both arms and were left out of the pairing.")
+        if outcome_pairing.dropped:
+            notes.append(f"{where}: {outcome_pairing.dropped} test episodes without a partner (missing in one arm "
+                         f"or for one seed) were dropped from the pairing; {len(outcome_pairing.episodes)} paired.")
+        for q in quantities:
+            t = tests[q.name]
+            if not q.binary and t.dropped > outcome_pairing.dropped:
+                notes.append(f"{where}: {q.name} paired on {t.episodes} episodes ({t.dropped} dropped: missing or "
+                             f"non-finite values).")
+        out.append(PairedComparison(planner, obj, reference, len(outcome_pairing.episodes),
+                                    max(1, len(outcome_pairing.seeds)), outcome_pairing.dropped, tests,
+                                    kinds[obj] == "baseline"))
     return tuple(out)
 
 
@@ -315,28 +594,50 @@ def _matrix_tables(report: Report) -> tuple[_Table, ...]:
     return tuple(out)
 
 
-def _pp(x: float) -> str:
-    return f"{100.0 * x:+.1f}"
+def _signed(x: float, digits: int) -> str:
+    return f"{x:+.{digits}f}" if math.isfinite(x) else "n/a"
+
+
+def _diff_text(t: PairedTest, q: PairedQuantity) -> str:
+    """Δ with its interval in printed units: ``-10.0 [-18.0, -2.0]``."""
+    d = q.digits
+    return (f"{_signed(q.scale * t.diff, d)} [{_signed(q.scale * t.ci_low, d)}, "
+            f"{_signed(q.scale * t.ci_high, d)}]")
+
+
+def _p_text(p: float) -> str:
+    return f"{p:.3g}" if math.isfinite(p) else "n/a"
 
 
 def _paired_tables(report: Report) -> tuple[_Table, ...]:
     pct = int(round(100 * report.level))
-    header = tuple(_Cell(t) for t in (
-        "Objective", "Pairs", f"Δ collisions pp [{pct}% CI]", "b / c", "McNemar p",
-        f"Δ success pp [{pct}% CI]", "b / c", "McNemar p"))
+    quantities = paired_quantities()
+    header = [_Cell("Objective"), _Cell("Episodes"), _Cell("Seeds"), _Cell("Unpaired")]
+    for q in quantities:
+        header += [_Cell(f"Δ {q.label} {q.unit} [{pct}% CI]"), _Cell(f"p ({SIGN_FLIP if q.binary else PAIRED_T})")]
     out = []
     for planner in report.planners:
         lines = []
         for pc in report.paired[planner]:
-            cells = [_label_cell(pc.objective), _Cell(str(pc.n_pairs))]
-            for t in (pc.collision, pc.success):
-                cells += [_Cell(f"{_pp(t.diff)} [{_pp(t.ci_low)}, {_pp(t.ci_high)}]"), _Cell(f"{t.b} / {t.c}"),
-                          _Cell(f"{t.p_value:.3g}")]
+            cells = [_label_cell(pc.objective), _Cell(str(pc.episodes)), _Cell(str(pc.seeds)), _Cell(str(pc.unpaired))]
+            for q in quantities:
+                t = pc.tests[q.name]
+                cells += [_Cell(_diff_text(t, q)), _Cell(_p_text(t.p_value))]
             lines.append(tuple(cells))
         if lines:
             title = f"Planner {planner}: paired against {objective_info(report.reference).label} ({report.reference})"
-            out.append(_Table(title, header, tuple(lines)))
+            out.append(_Table(title, tuple(header), tuple(lines)))
     return tuple(out)
+
+
+def _protocol_table(report: Report) -> _Table:
+    header = (_Cell("Setting"), _Cell("Value"))
+    if report.protocol is None:
+        return _Table("Protocol", header, (
+            (_Cell("Run configs"), _Cell("not recorded (the report was built from episode rows only)")),))
+    lines = tuple((_Cell(label), _Cell(", ".join(report.protocol[k]))) for k, label in PROTOCOL_FIELDS
+                  if k in report.protocol)
+    return _Table("Protocol", header, lines or ((_Cell("Run configs"), _Cell("record no protocol setting")),))
 
 
 def _all_tables(report: Report) -> tuple[tuple[_Table, ...], tuple[_Table, ...], tuple[_Table, ...]]:
@@ -352,10 +653,10 @@ def _md_cell(cell: _Cell) -> str:
     return f"{text} ± {cell.se}" if cell.se else text
 
 
-def _md_table(table: _Table) -> str:
+def _md_table(table: _Table, heading: bool = True, align: str = "---:|") -> str:
     width = len(table.header)
-    out = [f"#### {table.title}", "", "| " + " | ".join(_md_cell(c) for c in table.header) + " |",
-           "|" + "---|" + "---:|" * (width - 1)]
+    out = [f"#### {table.title}", ""] if heading else []
+    out += ["| " + " | ".join(_md_cell(c) for c in table.header) + " |", "|" + "---|" + align * (width - 1)]
     for line in table.lines:
         if isinstance(line, str):
             if line:
@@ -366,14 +667,17 @@ def _md_table(table: _Table) -> str:
 
 
 def to_markdown(report: Report) -> str:
-    """All tables as GitHub Markdown (best in **bold**, second <u>underlined</u>)."""
+    """All tables as GitHub Markdown (best in **bold**, second <u>underlined</u>), the protocol first."""
     planner_tables, matrix, paired = _all_tables(report)
-    parts = ["## Closed-loop results (mean ± standard error, pooled over training seeds)"]
+    parts = ["## Protocol", _md_table(_protocol_table(report), heading=False, align="---|")]
+    parts.append("## Closed-loop results (mean ± standard error clustered by test episode, "
+                 "pooled over training seeds)")
+    parts.append(SE_NOTE)
     parts += [_md_table(t) for t in planner_tables]
     parts.append("## Planner × objective")
     parts += [_md_table(t) for t in matrix]
-    parts.append(f"## Paired statistics against {report.reference} "
-                 f"(episodes paired by seed and episode seed; bootstrap {report.resamples} resamples)")
+    parts.append(f"## Paired statistics against {report.reference} (clustered by test episode)")
+    parts.append(paired_note(report))
     parts += [_md_table(t) for t in paired] or ["No paired statistics."]
     if report.notes:
         parts.append("## Notes\n\n" + "\n".join(f"- {n}" for n in report.notes))
@@ -384,7 +688,7 @@ def to_markdown(report: Report) -> str:
 
 _LATEX_SPECIALS = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
                    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-                   "Δ": r"$\Delta$", "–": "--", "×": r"$\times$"}
+                   "Δ": r"$\Delta$", "–": "--", "×": r"$\times$", "±": r"$\pm$", "−": "-"}
 
 
 def latex_escape(text: str) -> str:
@@ -398,9 +702,9 @@ def _tex_cell(cell: _Cell) -> str:
     return rf"{text} \scriptsize{{$\pm {cell.se}$}}" if cell.se else text
 
 
-def _tex_table(table: _Table) -> str:
+def _tex_table(table: _Table, columns: str | None = None) -> str:
     width = len(table.header)
-    out = [f"% {latex_escape(table.title)}", rf"\begin{{tabular}}{{l{'c' * (width - 1)}}}", r"\hline",
+    out = [f"% {latex_escape(table.title)}", rf"\begin{{tabular}}{{{columns or 'l' + 'c' * (width - 1)}}}", r"\hline",
            " & ".join(_tex_cell(c) for c in table.header) + r" \\", r"\hline"]
     for i, line in enumerate(table.lines):
         if isinstance(line, str):
@@ -414,27 +718,55 @@ def _tex_table(table: _Table) -> str:
     return "\n".join(out)
 
 
+def _tex_comment(text: str) -> str:
+    return f"% {latex_escape(text)}"
+
+
 def to_latex(report: Report) -> str:
-    """All tables as plain LaTeX tabulars in the paper's style (needs no package)."""
+    """All tables as plain LaTeX tabulars in the paper's style (needs no package), the protocol first.
+
+    How the ``±`` and the paired statistics were computed is written as comments (a caption's text).
+    """
     planner_tables, matrix, paired = _all_tables(report)
-    parts = [_tex_table(t) for t in (*planner_tables, *matrix, *paired)]
+    parts = [_tex_table(_protocol_table(report), "ll"), _tex_comment(SE_NOTE)]
+    parts += [_tex_table(t) for t in (*planner_tables, *matrix)]
+    if paired:
+        parts.append(_tex_comment(paired_note(report)))
+    parts += [_tex_table(t) for t in paired]
     parts += [f"% note: {latex_escape(n)}" for n in report.notes]
     return "\n\n".join(parts) + "\n"
 
 
 # -- csv / json ----------------------------------------------------------------------------
 
-_PAIRED_KEYS = ("n_pairs", *(f"{o}_{k}" for o in ("collision", "success")
-                             for k in ("diff", "ci_low", "ci_high", "b", "c", "p_value")))
+_TEST_KEYS = ("diff", "ci_low", "ci_high", "p_value", "test", "unit", "mean", "reference_mean", "episodes", "seeds",
+              "dropped", "b", "c")
+
+
+def _test_fields(t: PairedTest, q: PairedQuantity) -> dict[str, Any]:
+    """A test in printed units: diff, interval and means in pp (binary) or the metric's unit."""
+    return {"diff": q.scale * t.diff, "ci_low": q.scale * t.ci_low, "ci_high": q.scale * t.ci_high,
+            "p_value": t.p_value, "test": t.test, "unit": q.unit, "mean": q.scale * t.mean,
+            "reference_mean": q.scale * t.reference_mean, "episodes": t.episodes, "seeds": t.seeds,
+            "dropped": t.dropped, "b": t.b, "c": t.c}
+
+
+def _paired_keys() -> tuple[str, ...]:
+    return ("reference", "paired_episodes", "paired_seeds", "unpaired_episodes",
+            *(f"{q.name}_{k}" for q in paired_quantities() for k in _TEST_KEYS))
 
 
 def _paired_fields(pc: PairedComparison | None) -> dict[str, Any]:
     if pc is None:
-        return {k: float("nan") for k in _PAIRED_KEYS}
-    out: dict[str, Any] = {"n_pairs": pc.n_pairs}
-    for t in (pc.collision, pc.success):
-        out.update({f"{t.outcome}_{k}": getattr(t, k) for k in ("diff", "ci_low", "ci_high", "b", "c", "p_value")})
+        return {k: float("nan") for k in _paired_keys()} | {"reference": ""}
+    out: dict[str, Any] = {"reference": pc.reference, "paired_episodes": pc.episodes, "paired_seeds": pc.seeds,
+                           "unpaired_episodes": pc.unpaired}
+    for q in paired_quantities():
+        out.update({f"{q.name}_{k}": v for k, v in _test_fields(pc.tests[q.name], q).items()})
     return out
+
+
+_PROTOCOL_COLUMNS = tuple(f"protocol_{k}" for k, _ in PROTOCOL_FIELDS)
 
 
 def _flat_rows(report: Report) -> list[dict[str, Any]]:
@@ -443,21 +775,28 @@ def _flat_rows(report: Report) -> list[dict[str, Any]]:
         pcs = {pc.objective: pc for pc in report.paired[planner]}
         for row in report.rows[planner]:
             out.append({"planner": planner, "objective": row.objective, "label": row.info.label,
-                        "group": row.info.group, "seeds": " ".join(map(str, row.seeds)),
+                        "group": row.info.group, "kind": row.kind, "seeds": " ".join(map(str, row.seeds)),
+                        "test_episodes": row.test_episodes,
                         **{k: row.summary.get(k, float("nan")) for k in METRICS.summary_keys()},
+                        **{f"protocol_{k}": row.protocol.get(k, "") for k, _ in PROTOCOL_FIELDS},
                         **_paired_fields(pcs.get(row.objective))})
     return out
 
 
 def to_csv(report: Report) -> str:
-    """One line per (planner, objective): summary means, standard errors and paired stats vs the reference.
+    """One line per (planner, objective): summary means, clustered standard errors, the cell's protocol
+    (``protocol_*``, empty without run configs) and the paired statistics against the reference.
 
-    Missing values are ``nan``; rates are in the units of summarize (success in %,
-    collisions as counts); paired diffs and CIs are fractions of episodes.
+    Missing values are ``nan``; summary values are in the units of summarize (success in
+    %, collisions and timeouts as counts), ``*_se`` clustered by test episode; a paired
+    quantity's ``diff``, ``ci_low``, ``ci_high``, ``mean`` and ``reference_mean`` are in
+    its ``unit`` (``pp``: percentage points of episodes; ``m/s`` for speed); ``b``/``c``:
+    episodes where the objective's mean over seeds is above / below the reference's.
     """
     buf = io.StringIO()
     rows = _flat_rows(report)
-    fields = ["planner", "objective", "label", "group", "seeds", *METRICS.summary_keys(), *_PAIRED_KEYS]
+    fields = ["planner", "objective", "label", "group", "kind", "seeds", "test_episodes", *METRICS.summary_keys(),
+              *_PROTOCOL_COLUMNS, *_paired_keys()]
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
@@ -477,24 +816,34 @@ def _json_safe(x: Any) -> Any:
 
 
 def to_json(report: Report) -> dict[str, Any]:
-    """A JSON-ready dict: per planner per objective every summary key, the matrix, paired stats.
+    """A JSON-ready dict: the protocol, per planner per objective every summary key, the matrix, paired stats.
 
-    NaN becomes None.
+    NaN becomes None. ``statistics`` says how the ``_se`` and the paired statistics were
+    computed; ``protocol`` is None without run configs.
     """
     tables = {}
     for planner in report.planners:
         rk = ranks(report, planner)
-        tables[planner] = {r.objective: {"label": r.info.label, "group": r.info.group, "seeds": list(r.seeds),
-                                         **r.summary, "rank": rk[r.objective]} for r in report.rows[planner]}
+        tables[planner] = {r.objective: {"label": r.info.label, "group": r.info.group, "kind": r.kind,
+                                         "seeds": list(r.seeds), "test_episodes": r.test_episodes, **r.summary,
+                                         "rank": rk[r.objective], "protocol": dict(r.protocol)}
+                           for r in report.rows[planner]}
     matrix = {m.name: {obj: {p: (None if report.row(p, obj) is None else report.row(p, obj).summary.get(m.name))
                              for p in report.planners} for obj in report.objectives}
               for m in _matrix_metrics()}
-    paired = {planner: {pc.objective: {"reference": pc.reference, **_paired_fields(pc)}
+    paired = {planner: {pc.objective: {"reference": pc.reference, "episodes": pc.episodes, "seeds": pc.seeds,
+                                       "unpaired": pc.unpaired, "baseline": pc.baseline,
+                                       **{q.name: _test_fields(pc.tests[q.name], q) for q in paired_quantities()}}
                         for pc in report.paired[planner]} for planner in report.planners}
+    protocol = None if report.protocol is None else {
+        k: {"label": label, "values": list(report.protocol[k])} for k, label in PROTOCOL_FIELDS if k in report.protocol}
+    statistics = {"se": SE_NOTE, "paired": paired_note(report),
+                  "interval": "two-level cluster bootstrap (test episodes x training seeds), percentile",
+                  "tests": {q.name: SIGN_FLIP if q.binary else PAIRED_T for q in paired_quantities()}}
     return _json_safe({"reference": report.reference, "level": report.level, "resamples": report.resamples,
-                       "bootstrap_seed": report.bootstrap_seed, "planners": list(report.planners),
-                       "objectives": list(report.objectives), "tables": tables, "matrix": matrix,
-                       "paired": paired, "notes": list(report.notes)})
+                       "bootstrap_seed": report.bootstrap_seed, "statistics": statistics, "protocol": protocol,
+                       "planners": list(report.planners), "objectives": list(report.objectives), "tables": tables,
+                       "matrix": matrix, "paired": paired, "notes": list(report.notes)})
 
 
 def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
@@ -514,7 +863,7 @@ def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
 
 
 def to_terminal(report: Report) -> Any:
-    """A rich renderable of all tables (``rich.print(to_terminal(report))``); Markdown text without rich."""
+    """A rich renderable of the protocol and all tables (``rich.print(to_terminal(report))``); Markdown without rich."""
     try:
         from rich.console import Group
         from rich.table import Table
@@ -522,9 +871,8 @@ def to_terminal(report: Report) -> Any:
     except ImportError:  # rich is a dependency, but a report must still print without it
         return to_markdown(report)
     styles = {1: "bold", 2: "underline"}
-    renderables: list[Any] = []
-    planner_tables, matrix, paired = _all_tables(report)
-    for t in (*planner_tables, *matrix, *paired):
+
+    def render(t: _Table) -> Any:
         table = Table(title=t.title, title_justify="left")
         for i, c in enumerate(t.header):
             table.add_column(c.text, justify="left" if i == 0 else "right")
@@ -537,6 +885,14 @@ def to_terminal(report: Report) -> Any:
                 continue
             table.add_row(*(Text.assemble((c.text, styles.get(c.rank, "")), f" ± {c.se}" if c.se else "")
                             for c in line))
-        renderables.append(table)
+        return table
+
+    planner_tables, matrix, paired = _all_tables(report)
+    renderables: list[Any] = [render(_protocol_table(report))]
+    renderables += [render(t) for t in (*planner_tables, *matrix)]
+    renderables.append(Text(SE_NOTE, style="dim"))
+    renderables += [render(t) for t in paired]
+    if paired:
+        renderables.append(Text(paired_note(report), style="dim"))
     renderables += [Text(f"note: {n}", style="dim") for n in report.notes]
     return Group(*renderables)

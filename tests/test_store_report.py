@@ -1,4 +1,4 @@
-"""Result store (SQLite, atomic cells, kill safety), report tables and paired statistics, plots."""
+"""Result store (SQLite, atomic cells, kill safety), report tables, clustered paired statistics, protocol, plots."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from capo.report import (
     to_terminal,
     write_tables,
 )
-from capo.stats import paired_bootstrap_ci
+from capo.stats import cluster_bootstrap_ci, sign_flip_exact
 from capo.store import ResultStore, cell_hash
 
 REPO = Path(__file__).resolve().parents[1]
@@ -203,10 +203,12 @@ def _row(planner: str, objective: str, seed: int, ep: int, outcome: str, **kw: A
 
 
 def _paired_rows() -> list[dict[str, Any]]:
-    """100 paired episodes (2 seeds x 50, episode seeds repeat across seeds).
+    """2 training seeds x 50 test episodes (episode seeds repeat across seeds).
 
-    cf_max collides on 0-9, nll on 5-24: collisions 10 vs 20, b=5 (0-4), c=15 (10-24).
-    nll times out on 90-94: success b=20 (10-24, 90-94), c=5 (0-4).
+    Seed 0: cf_max collides on episodes 0-9, nll on 5-24. Seed 1: nll times out on
+    episodes 40-44. Per episode, the mean over seeds of cf_max - nll is +1/2 for
+    collisions on 0-4, -1/2 on 10-24; for success -1/2 on 0-4, +1/2 on 10-24 and 40-44;
+    for timeouts -1/2 on 40-44.
     """
     rows = []
     for i in range(100):
@@ -221,23 +223,80 @@ def _paired_rows() -> list[dict[str, Any]]:
 def test_paired_statistics_known_answer() -> None:
     report = build_report(_paired_rows())
     (pc,) = report.paired["idm"]
-    assert (pc.objective, pc.reference, pc.n_pairs) == ("cf_max", "nll", 100)
-    col, suc = pc.collision, pc.success
-    assert (col.b, col.c) == (5, 15) and (suc.b, suc.c) == (20, 5)
-    assert col.p_value == pytest.approx(binomtest(5, 20, 0.5, alternative="two-sided").pvalue, rel=1e-12)
-    assert suc.p_value == pytest.approx(binomtest(20, 25, 0.5, alternative="two-sided").pvalue, rel=1e-12)
-    assert col.diff == pytest.approx(-0.10) and suc.diff == pytest.approx(0.15)
+    assert (pc.objective, pc.reference, pc.episodes, pc.seeds, pc.unpaired) == ("cf_max", "nll", 50, 2, 0)
+    col, suc, tmo, spd = pc.collision, pc.success, pc.timeout, pc.speed
+    # The episodes are the units: with one discordant seed per episode the sign-flip test
+    # is the binomial test of the episodes that moved each way.
+    assert (col.b, col.c) == (5, 15) and (suc.b, suc.c) == (20, 5) and (tmo.b, tmo.c) == (0, 5)
+    assert col.p_value == pytest.approx(binomtest(5, 20, 0.5, alternative="two-sided").pvalue, rel=1e-9)
+    assert suc.p_value == pytest.approx(binomtest(20, 25, 0.5, alternative="two-sided").pvalue, rel=1e-9)
+    assert tmo.p_value == pytest.approx(binomtest(0, 5, 0.5).pvalue, rel=1e-9)
+    assert col.diff == pytest.approx(-0.10) and suc.diff == pytest.approx(0.15) and tmo.diff == pytest.approx(-0.05)
     assert col.ci_low < -0.10 < col.ci_high and suc.ci_low < 0.15 < suc.ci_high
     assert -1 <= col.ci_low and col.ci_high <= 1
+    assert spd.test == "paired t" and spd.diff == 0.0 and spd.p_value == 1.0  # identical speeds
+    assert all(t.episodes == 50 and t.seeds == 2 for t in pc.tests.values())
     again = build_report(_paired_rows())
     assert again.paired == report.paired  # fixed bootstrap seed: reproducible
+
+
+def _seed_rows(seeds: tuple[int, ...]) -> list[dict[str, Any]]:
+    """The same 40 episodes for every seed: cf_max collides on 0-5, nll on 3-17; speeds differ by episode."""
+    return [_row("idm", obj, s, e, "collision" if lo <= e < hi else "success", speed=10.0 + (e % 7) * shift)
+            for s in seeds for e in range(40) for obj, lo, hi, shift in (("cf_max", 0, 6, 0.3), ("nll", 3, 18, 0.1))]
+
+
+def test_duplicated_seeds_do_not_shrink_the_report_statistics() -> None:
+    one, three = build_report(_seed_rows((0,))), build_report(_seed_rows((0, 1, 2)))
+    (a,), (b,) = one.paired["idm"], three.paired["idm"]
+    assert (a.seeds, b.seeds, a.episodes, b.episodes) == (1, 3, 40, 40)
+    for name in ("collision", "success", "timeout", "speed"):
+        ta, tb = a.tests[name], b.tests[name]
+        assert (tb.diff, tb.ci_low, tb.ci_high) == pytest.approx((ta.diff, ta.ci_low, ta.ci_high), abs=1e-12), name
+        assert tb.p_value == pytest.approx(ta.p_value, rel=1e-9), name
+    # The table's standard errors are clustered by episode: unchanged by duplicated seeds.
+    for obj in ("cf_max", "nll"):
+        sa, sb = one.row("idm", obj).summary, three.row("idm", obj).summary
+        assert sb["success_rate_se"] == pytest.approx(sa["success_rate_se"])
+        assert sb["speed_se"] == pytest.approx(sa["speed_se"])
+        assert sb["collisions_se"] == pytest.approx(3 * sa["collisions_se"])  # a count of 3x the rows
+        assert three.row("idm", obj).test_episodes == 40 and three.row("idm", obj).episodes == 120
+
+
+def test_missing_episodes_are_dropped_and_counted() -> None:
+    rows = [r for r in _seed_rows((0, 1)) if not (r["objective"] == "nll" and r["episode_seed"] in (0, 1, 2))]
+    rows = [r for r in rows if not (r["objective"] == "cf_max" and r["seed"] == 1 and r["episode_seed"] == 39)]
+    report = build_report(rows)
+    (pc,) = report.paired["idm"]
+    assert (pc.episodes, pc.unpaired, pc.seeds) == (36, 4, 2)
+    assert pc.collision.dropped == 4 and pc.collision.episodes == 36
+    assert any("4 test episodes without a partner" in n for n in report.notes)
+    assert "| R2P2 Weight_pik | 36 | 2 | 4 |" in to_markdown(report)
+    by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
+    assert by_obj["cf_max"]["unpaired_episodes"] == "4" and by_obj["cf_max"]["collision_dropped"] == "4"
+    assert to_json(report)["paired"]["idm"]["cf_max"]["unpaired"] == 4
+
+
+def test_baseline_pairs_with_every_seed_of_the_reference() -> None:
+    rows = [r for r in _seed_rows((0, 1, 2)) if r["objective"] == "nll"]
+    # a third seed of nll collides on 30-34 as well
+    rows = [{**r, "outcome": "collision"} if r["seed"] == 2 and 30 <= r["episode_seed"] < 35 else r for r in rows]
+    rows += [_row("idm", "constant_velocity", 0, e, "collision" if e < 10 else "success") for e in range(40)]
+    (pc,) = build_report(rows).paired["idm"]
+    assert pc.baseline and (pc.objective, pc.episodes, pc.seeds) == ("constant_velocity", 40, 3)
+    x = np.array([e < 10 for e in range(40)], dtype=float)
+    y = np.array([[3 <= e < 18 or (s == 2 and 30 <= e < 35) for e in range(40)] for s in range(3)], dtype=float)
+    d = x - y.mean(axis=0)
+    assert pc.collision.diff == pytest.approx(d.mean())
+    assert pc.collision.p_value == pytest.approx(sign_flip_exact(np.rint(3 * d)))
+    assert (pc.collision.ci_low, pc.collision.ci_high) == pytest.approx(cluster_bootstrap_ci(x - y), abs=1e-12)
 
 
 def test_bootstrap_ci_reproducible_and_covering() -> None:
     x = np.r_[np.ones(30), np.zeros(70)]
     y = np.r_[np.ones(20), np.zeros(80)]
-    a = paired_bootstrap_ci(x, y, 2000, 0.95, seed=7)
-    assert a == paired_bootstrap_ci(x, y, 2000, 0.95, seed=7)
+    a = cluster_bootstrap_ci(x - y, 2000, 0.95, seed=7)
+    assert a == cluster_bootstrap_ci(x - y, 2000, 0.95, seed=7)
     assert a[0] < 0.10 < a[1]
 
 
@@ -292,7 +351,7 @@ def test_latex_structure() -> None:
     for ch in unescaped:
         depth += {"{": 1, "}": -1}.get(ch, 0)
         assert depth >= 0
-    assert tex.count(r"\begin{tabular}") == tex.count(r"\end{tabular}") == 4  # table, 2 matrices, paired
+    assert tex.count(r"\begin{tabular}") == tex.count(r"\end{tabular}") == 5  # protocol, table, 2 matrices, paired
     assert r"\textbf{95.0\%}" in tex and r"\underline{90.0\%}" in tex and r"\scriptsize{$\pm" in tex
     assert r"third\_party" in tex and "third_party" not in tex.replace(r"third\_party", "")
     assert tex.count("$") % 2 == 0
@@ -305,18 +364,27 @@ def test_csv_json_terminal_and_files(tmp_path: Path) -> None:
     by_obj = {r["objective"]: r for r in rows}
     assert float(by_obj["cf_max"]["episodes"]) == 120
     assert math.isnan(float(by_obj["constant_velocity"]["ade"]))
-    assert int(by_obj["cf_max"]["collision_b"]) >= 0 and math.isnan(float(by_obj["nll"]["n_pairs"]))
+    assert int(by_obj["cf_max"]["collision_b"]) >= 0 and math.isnan(float(by_obj["nll"]["paired_episodes"]))
+    assert by_obj["cf_max"]["collision_unit"] == "pp" and by_obj["cf_max"]["speed_unit"] == "m/s"
+    assert by_obj["constant_velocity"]["kind"] == "baseline" and by_obj["cf_max"]["test_episodes"] == "50"
     data = json.loads(json.dumps(to_json(report), allow_nan=False))
     assert data["tables"]["idm"]["constant_velocity"]["ade"] is None
     assert data["matrix"]["collisions"]["cf_max"]["idm"] == report.row("idm", "cf_max").summary["collisions"]
     assert set(data["paired"]["idm"]) == {o for o in report.objectives if o != "nll"}
+    cf = data["paired"]["idm"]["cf_max"]
+    assert set(cf) >= {"episodes", "seeds", "unpaired", "collision", "success", "timeout", "speed"}
+    assert cf["collision"]["unit"] == "pp" and cf["speed"]["test"] == "paired t"
+    cf_pc = next(pc for pc in report.paired["idm"] if pc.objective == "cf_max")
+    assert cf["collision"]["diff"] == pytest.approx(100 * cf_pc.collision.diff)  # in percentage points
+    assert data["protocol"] is None and "clustered by test episode" in data["statistics"]["se"]
     paths = write_tables(report, tmp_path / "tables")
     assert sorted(p.name for p in paths) == ["table.csv", "table.json", "table.md", "table.tex"]
     assert all(p.stat().st_size > 0 for p in paths)
     from rich.console import Console
     console = Console(file=io.StringIO(), width=200)
     console.print(to_terminal(report))
-    assert "R2P2 Weight_pik" in console.file.getvalue()
+    text = console.file.getvalue()
+    assert "R2P2 Weight_pik" in text and "Δ timeouts pp" in text and "Δ speed m/s" in text and "Protocol" in text
 
 
 def test_report_from_store(tmp_path: Path) -> None:
@@ -328,6 +396,95 @@ def test_report_from_store(tmp_path: Path) -> None:
             store.finish(_cfg(objective=obj, seed=seed), rows)
         from_store = build_report(store)
     assert from_store.paired == build_report(_paired_rows()).paired
+
+
+def _cell_config(objective: str, seed: int, kind: str = "trained", **train: Any) -> dict[str, Any]:
+    """A cell's config as capo.grid.Cell.to_dict writes it (trained cells carry collect and train)."""
+    out: dict[str, Any] = {"scenario": "jaywalk", "planner": "idm", "planner_spec": {}, "objective": objective,
+                           "seed": seed, "kind": kind,
+                           "eval": {"episodes": 40, "seed": 0, "k_learned": 1, "k_oracle": 5}}
+    if kind == "trained":
+        out["collect"] = {"episodes": 64, "seed": 0, "oracle_k": 5, "frame_stride": 2, "batch_episodes": 64}
+        out["train"] = {"epochs": 20, "batch_size": 64, "lr": 1e-3, "holdout": 0.2, "patience": 3, "k": 10,
+                        "seed": seed, "select_on": "auto", **train}
+    return out
+
+
+def _protocol_rows() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    rows = _seed_rows((0, 1)) + [_row("idm", "oracle", 0, e, "success") for e in range(40)]
+    configs = [_cell_config(obj, s, steps=500, init="pretrained", pretrain_steps=200)
+               for obj in ("nll", "cf_max") for s in (0, 1)]
+    return rows, configs + [_cell_config("oracle", 0, kind="baseline")]
+
+
+def test_protocol_in_every_format(tmp_path: Path) -> None:
+    rows, configs = _protocol_rows()
+    report = build_report(rows, runs=configs)
+    p = report.protocol
+    assert p is not None
+    assert p["budget"] == ("500 steps",) and p["start"] == ("pretrained (200 pretraining steps)",)
+    assert p["selection"][0].startswith("auto: best epoch on held-out NLL") and "20% of frames" in p["selection"][0]
+    assert p["seeds"] == ("0", "1") and p["batch_size"] == ("64",) and p["lr"] == ("0.001",)
+    assert p["k_train"] == ("10",) and p["test_episodes"] == ("40",)
+    assert (p["k_test_learned"], p["k_test_oracle"]) == (("1",), ("5",))
+    assert report.row("idm", "oracle").kind == "baseline" and report.row("idm", "oracle").protocol == {
+        "test_episodes": "40", "test_seed": "0", "k_test_learned": "1", "k_test_oracle": "5"}
+    (oracle,) = [pc for pc in report.paired["idm"] if pc.objective == "oracle"]
+    assert oracle.baseline and oracle.seeds == 2  # known a baseline from its config
+    md = to_markdown(report)
+    for text in ("| Training budget | 500 steps |", "| Start | pretrained (200 pretraining steps) |",
+                 "| Selection rule | auto: best epoch on held-out NLL", "| K at test, oracle | 5 |",
+                 "| Training seeds | 0, 1 |", "| Test episodes per cell | 40 |"):
+        assert text in md, text
+    tex = to_latex(report)
+    assert r"Training budget & 500 steps \\" in tex and "Start & pretrained (200 pretraining steps)" in tex
+    assert "Selection rule & auto: best epoch on held-out NLL" in tex
+    by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
+    assert by_obj["cf_max"]["protocol_budget"] == "500 steps" and by_obj["cf_max"]["protocol_seeds"] == "0, 1"
+    assert by_obj["oracle"]["protocol_budget"] == "" and by_obj["oracle"]["protocol_k_test_oracle"] == "5"
+    data = json.loads(json.dumps(to_json(report), allow_nan=False))
+    assert data["protocol"]["budget"] == {"label": "Training budget", "values": ["500 steps"]}
+    assert data["tables"]["idm"]["cf_max"]["protocol"]["start"] == "pretrained (200 pretraining steps)"
+    from rich.console import Console
+    console = Console(file=io.StringIO(), width=200)
+    console.print(to_terminal(report))
+    text = console.file.getvalue()
+    assert "Training budget" in text and "500 steps" in text and "pretrained (200 pretraining steps)" in text
+
+
+def test_protocol_of_an_older_store_and_epochs(tmp_path: Path) -> None:
+    """Configs without train.steps / init / pretrain_steps: an epoch budget, from scratch."""
+    rows, _ = _protocol_rows()
+    configs = [_cell_config(obj, s) for obj in ("nll", "cf_max") for s in (0, 1)]
+    configs[1]["train"]["lr"] = 3e-4  # a setting that differs between cells is listed, not hidden
+    with ResultStore(tmp_path / "r.sqlite") as store:
+        for cfg in configs + [_cell_config("oracle", 0, kind="baseline")]:
+            store.finish(cfg, [r for r in rows if r["objective"] == cfg["objective"] and r["seed"] == cfg["seed"]])
+        report = build_report(store)  # the store's run configs are read too
+    p = report.protocol
+    assert p is not None and p["budget"] == ("20 epochs at most (early stopping, patience 3)",)
+    assert p["start"] == ("scratch",) and p["lr"] == ("0.001", "0.0003")
+    assert "| Learning rate | 0.001, 0.0003 |" in to_markdown(report)
+    assert report.row("idm", "nll").protocol["lr"] == "0.001, 0.0003"
+
+
+def test_protocol_of_real_grid_cells() -> None:
+    from capo.grid import load_grid_config
+    from capo.grid.cells import make_cell
+
+    cfg = load_grid_config("smoke")
+    cell = make_cell(cfg, "idm", "cf_max", 0).to_dict()
+    rows = [_row("idm", "cf_max", 0, e, "success") for e in range(3)]
+    report = build_report(rows, runs=[{"config": cell}])  # store run dicts carry the config
+    assert report.protocol is not None and report.protocol["batch_size"] == (str(cfg.train.batch_size),)
+    assert report.protocol["test_episodes"] == (str(cfg.eval.episodes),)
+    assert report.protocol["start"][0] in ("scratch",) or report.protocol["start"][0].startswith("pretrained")
+
+
+def test_without_run_configs_the_protocol_says_so() -> None:
+    report = build_report(_seed_rows((0,)))
+    assert report.protocol is None
+    assert "not recorded" in to_markdown(report) and to_json(report)["protocol"] is None
 
 
 def test_plots_written(tmp_path: Path) -> None:
@@ -385,10 +542,29 @@ def test_planner_time_is_shown_not_ranked() -> None:
             for e in range(4)]
     report = build_report(rows)
     md = to_markdown(report)
-    assert "Planner (ms/step)" in md.splitlines()[4]  # the planner table's header
+    header = next(ln for ln in md.splitlines() if ln.startswith("| Predictive Model"))
+    assert "Planner (ms/step)" in header  # the planner table's header
     assert _md_line(md, "R2P2 Weight_pik")[-1] == "1.00 ± 0.000"  # shown, never bold: a timing
     assert "planner_ms" not in ranks(report, "idm")["cf_max"]
     assert "Planner (ms/step)" in to_latex(report)
     by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
     assert float(by_obj["nll"]["planner_ms"]) == 2.0 and "planner_ms_se" in by_obj["nll"]
     assert to_json(report)["tables"]["idm"]["cf_max"]["planner_ms"] == 1.0
+
+
+def test_plot_intervals_are_clustered_by_episode() -> None:
+    from capo.plots import _point, effective_n, wilson_interval
+
+    one, three = build_report(_seed_rows((0,))), build_report(_seed_rows((0, 1, 2)))
+    for name in ("success_rate", "collisions", "speed"):
+        from capo.metrics import METRICS
+
+        a, b = _point(one, "idm", "nll", METRICS[name]), _point(three, "idm", "nll", METRICS[name])
+        assert a is not None and b == pytest.approx(a), name  # duplicated seeds: the same interval
+    # one seed, one row per episode: the effective n is the number of episodes, the plain Wilson interval
+    p = one.row("idm", "nll").summary["success_rate"] / 100
+    se = one.row("idm", "nll").summary["success_rate_se"] / 100
+    assert effective_n(p, se, 40, 40) == pytest.approx(39)  # the clustered SE has ddof=1: p(1-p)/(E-1)
+    assert effective_n(0.0, 0.0, 120, 40) == 40.0  # no spread: the episodes are the units
+    lo, hi = wilson_interval(0.25 * 40, 40)
+    assert lo < 0.25 < hi
