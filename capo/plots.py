@@ -1,14 +1,20 @@
 """Report figures (matplotlib, Agg, no pyplot state): outcome rates, the other metrics, ADE against control error.
 
-:func:`write_plots` writes
+Every interval respects the grid's design: a cell's rows are (training seed, test
+episode) pairs and the seeds replay the same episodes, so the rows are not independent.
+The intervals come from the report's standard errors clustered by test episode
+(:func:`capo.stats.clustered_se`). :func:`write_plots` writes
 
 - ``outcomes.png``: per objective, one marker per planner, the rate of each outcome
   metric shown in the tables (``rate``/``count`` metrics of :data:`capo.metrics.METRICS`:
-  success rate, collisions) with 95% Wilson intervals, one panel per metric;
+  success rate, collisions) with 95% Wilson intervals at the cell's *effective* number
+  of episodes (:func:`effective_n`: ``p (1 - p) / se^2`` from the clustered standard
+  error, the number of test episodes when the rate is 0 or 1), one panel per metric;
 - ``metrics.png``: the same for every ``mean`` metric shown in the tables (speed, jerk,
-  ADE, control error, planner time) with 95% normal intervals, one panel per metric;
+  ADE, control error, planner time) with 95% normal intervals (± 1.96 clustered
+  standard errors), one panel per metric;
 - ``ade_vs_control_error.png``: per planner, each objective's mean ADE against its mean
-  control error with 95% normal error bars, labelled by objective.
+  control error with 95% normal error bars (clustered), labelled by objective.
 """
 
 from __future__ import annotations
@@ -27,8 +33,11 @@ from capo.report import Report, objective_info
 _Z95 = 1.959963984540054
 
 
-def wilson_interval(k: int, n: int, z: float = _Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n (stays inside [0, 1] at 0 or n hits)."""
+def wilson_interval(k: float, n: float, z: float = _Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n (stays inside [0, 1] at 0 or n hits).
+
+    ``n`` may be an effective (non-integer) sample size, ``k`` then ``p * n``.
+    """
     if n <= 0:
         return float("nan"), float("nan")
     p = k / n
@@ -59,6 +68,18 @@ def _axis_title(metric: Metric, rate: bool = False) -> str:
     return f"{metric.label} {metric.arrow}".rstrip()
 
 
+def effective_n(p: float, se: float, rows: int, episodes: int) -> float:
+    """Episodes a rate ``p`` (a fraction) with clustered standard error ``se`` is worth.
+
+    ``p (1 - p) / se^2``, the binomial sample size that would give that standard error,
+    kept within [1, rows]; at p = 0 or 1 (no spread to estimate it from), or without a
+    finite ``se``, the number of distinct test episodes: the independent units.
+    """
+    if 0.0 < p < 1.0 and math.isfinite(se) and se > 0.0:
+        return min(float(rows), max(1.0, p * (1.0 - p) / se ** 2))
+    return float(max(1, min(episodes, rows) if episodes else rows))
+
+
 def _point(report: Report, planner: str, obj: str, metric: Metric) -> tuple[float, float, float] | None:
     """(value, lower and upper error) of one objective's marker, or None without a finite value."""
     row = report.row(planner, obj)
@@ -66,9 +87,13 @@ def _point(report: Report, planner: str, obj: str, metric: Metric) -> tuple[floa
         return None
     if metric.aggregate in ("rate", "count"):
         k, n = metric.hits(row.summary, row.episodes), row.episodes
-        a, b = wilson_interval(k, n)
+        p = k / n
+        se = float(row.summary.get(metric.name + "_se", float("nan")))
+        se = se / 100.0 if metric.aggregate == "rate" else se / n  # as a fraction of episodes
+        m = effective_n(p, se, n, row.test_episodes)
+        a, b = wilson_interval(p * m, m)
         # Rounding can put a Wilson bound a hair past the estimate at 0 or n hits.
-        return 100 * k / n, max(0.0, 100 * (k / n - a)), max(0.0, 100 * (b - k / n))
+        return 100 * p, max(0.0, 100 * (p - a)), max(0.0, 100 * (b - p))
     v, se = float(row.summary.get(metric.name, float("nan"))), float(row.summary.get(metric.name + "_se", 0.0))
     if not math.isfinite(v):
         return None
@@ -129,7 +154,8 @@ def _ade_control_plot(report: Report, path: Path) -> None:
         ax.set_xlabel(f"{x_metric.label} |π(y) − π(ŷ)| ({x_metric.unit})")
         ax.set_ylabel(y_metric.label)
         ax.grid(alpha=0.3)
-    fig.suptitle("ADE against control error (mean ± 95% normal interval; green: ours, grey: reference)")
+    fig.suptitle("ADE against control error (mean ± 95% normal interval clustered by episode; "
+                 "green: ours, grey: reference)")
     fig.savefig(path, dpi=120)
 
 
@@ -142,8 +168,10 @@ def write_plots(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
     paths = []
     for name, metrics, title in (
             ("outcomes.png", _outcome_metrics(),
-             "Closed-loop outcomes, 95% Wilson intervals (shaded: reference predictors)"),
-            ("metrics.png", _mean_metrics(), "Closed-loop metrics, mean ± 95% normal interval (shaded: reference)")):
+             "Closed-loop outcomes, 95% Wilson intervals at the episode-clustered effective n "
+             "(shaded: reference predictors)"),
+            ("metrics.png", _mean_metrics(), "Closed-loop metrics, mean ± 95% normal interval clustered by episode "
+             "(shaded: reference)")):
         if metrics:
             paths.append(out / name)
             _per_objective_plot(report, metrics, paths[-1], title)
