@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.counterfactual import frames  # noqa: E402
-from capo.objectives import build_objective, register_builtins  # noqa: E402
+from capo.objectives import build_objective  # noqa: E402
 from capo.predictors.r2p2 import R2P2Predictor  # noqa: E402
 from capo.registry import make_planner  # noqa: E402
 from capo.train import TrainConfig, train  # noqa: E402
@@ -49,9 +49,8 @@ def epoch(name: str, planner_name: str, data, cfg: TrainConfig) -> tuple[float, 
     planner = make_planner(planner_name)
     model = R2P2Predictor(JaywalkConfig(), seed=0)
     training = lambda: model.training  # noqa: E731 - held-out scoring runs in eval mode
-    method = "plan_many" if hasattr(planner, "plan_many") else "plan"
-    timer = Timed(getattr(planner, method), training)
-    setattr(planner, method, timer)
+    timer = Timed(planner.plan_many, training)  # the counterfactual engine's entry
+    planner.plan_many = timer
     model.sample = sampler = Timed(model.sample, training)
     result = train(build_objective(name, planner), model, data, cfg)
     row = result.log[0]
@@ -67,7 +66,6 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    register_builtins()
     data = frames(args.frames, args.seed)
     cfg = TrainConfig(epochs=1, batch_size=args.batch_size, holdout=0.1, k=args.k, seed=args.seed)
     print(f"{len(data)} frames ({int(round(len(data) * 0.9))} trained), batch {args.batch_size}, K = {args.k}, "

@@ -14,13 +14,13 @@ from capo.registry import PLANNERS, UnknownNameError
 
 
 def cmd_planners(args: argparse.Namespace) -> int:
+    from capo.registry import make_planner
     from planners.base import describe
 
     for name in PLANNERS.names():
         try:
-            cls = PLANNERS.get(name)
-            flag = getattr(cls, "differentiable", "?")
-            print(f"{name:<16} differentiable={flag!s:<5}  {describe(cls())}")
+            planner = make_planner(name)
+            print(f"{name:<16} differentiable={planner.differentiable!s:<5}  {describe(planner)}")
         except Exception as exc:  # noqa: BLE001 - a broken plugin is listed, not fatal
             print(f"{name:<16} (failed to load: {exc})")
     return 0

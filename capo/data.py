@@ -20,11 +20,12 @@ from torch import Tensor
 from capo.batch import SceneBatch
 from capo.evaluate import road_spec, run_episodes
 from capo.predictors.oracle import OraclePredictor
+from capo.seeds import episode_list
 from planners.base import Planner, RoadSpec
 from scenarios.base import ScenarioConfig, Simulation
 
-FORMAT_VERSION = 1
-FIELDS = ("ego", "ego_past", "ego_future", "agents_past", "agents_future", "mask")
+FORMAT_VERSION = 2  # 2: frames carry their episode seed (split by episode)
+FIELDS = ("ego", "ego_past", "ego_future", "agents_past", "agents_future", "mask", "episode")
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class CollectConfig:
     """How expert data is gathered."""
 
     episodes: int = 64  # training episodes rolled out
-    seed: int = 0  # seed of the training episodes (disjoint from test seeds by construction)
+    seed: int = 0  # collection seed; the grid sets it to the training seed (capo.seeds "collect" space)
     oracle_k: int = 5  # [samples] the expert plans on this many oracle samples
     frame_stride: int = 2  # [steps] record every n-th step
     batch_episodes: int = 64  # episodes run in lockstep at once
@@ -53,6 +54,7 @@ class FrameDataset:
     agents_past: Tensor  # [F, N, P, 2]
     agents_future: Tensor  # [F, N, T, 2]
     mask: Tensor  # [F, N] bool
+    episode: Tensor  # [F] int64 seed of the episode each frame comes from
     road: RoadSpec
 
     def __len__(self) -> int:
@@ -63,11 +65,23 @@ class FrameDataset:
                           mask=self.mask[idx], road=self.road, agents_future=self.agents_future[idx],
                           ego_future=self.ego_future[idx])
 
-    def split(self, holdout: float, seed: int) -> tuple["FrameDataset", "FrameDataset"]:
-        """Random train / held-out split of the frames."""
-        perm = torch.randperm(len(self), generator=torch.Generator().manual_seed(seed))
-        cut = len(self) - max(1, int(round(holdout * len(self))))
-        return self.subset(perm[:cut]), self.subset(perm[cut:])
+    @property
+    def episodes(self) -> Tensor:
+        """Sorted distinct episode seeds."""
+        return torch.unique(self.episode)
+
+    def split(self, holdout: float, seed: int) -> tuple[FrameDataset, FrameDataset]:
+        """Train / held-out split by *episode*: frames of one episode (0.2-0.4 s apart with 3 s
+        futures, near-duplicates) never straddle the split. At least one episode is held out
+        and one kept when there are two or more."""
+        episodes = self.episodes
+        n = len(episodes)
+        if n < 2:
+            raise ValueError(f"a train/held-out split by episode needs >= 2 episodes, got {n}")
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+        held_out = episodes[perm[: min(n - 1, max(1, int(round(holdout * n))))]]
+        is_held = torch.isin(self.episode, held_out)
+        return self.subset(torch.nonzero(~is_held).squeeze(1)), self.subset(torch.nonzero(is_held).squeeze(1))
 
     def subset(self, idx: Tensor) -> "FrameDataset":
         return FrameDataset(**{f: getattr(self, f)[idx] for f in FIELDS}, road=self.road)
@@ -93,9 +107,10 @@ class FrameDataset:
 class _FrameRecorder:
     """Keeps observed agents of every ``stride``-th step; futures are cut from the history at the end."""
 
-    def __init__(self, cfg: ScenarioConfig, stride: int) -> None:
+    def __init__(self, cfg: ScenarioConfig, stride: int, seeds: list[int]) -> None:
         self.cfg = cfg
         self.stride = stride
+        self.seeds = torch.tensor(seeds, dtype=torch.int64)  # [E] of the batch being recorded
         self.items: list[tuple[int, Tensor, SceneBatch, Tensor]] = []
         self.frames: list[dict[str, Tensor]] = []
 
@@ -128,6 +143,7 @@ class _FrameRecorder:
                 "agents_past": gather(batch.agents_past),
                 "agents_future": gather(sim.realised_futures(t)[idx]),
                 "mask": gather(batch.mask),
+                "episode": self.seeds[idx[sel]],
             })
 
 
@@ -151,11 +167,12 @@ def collect(cfg: ScenarioConfig, planner: Planner, collect_cfg: CollectConfig,
             on_episode_done: Callable[[int], None] | None = None) -> FrameDataset:
     """Roll out ``cfg`` with ``planner`` on oracle predictions and record frames."""
     frames: list[dict[str, Tensor]] = []
-    seeds = [10_000_019 * (collect_cfg.seed + 1) + i for i in range(collect_cfg.episodes)]  # never test seeds
+    seeds = episode_list("collect", collect_cfg.seed, collect_cfg.episodes)  # never test seeds
     oracle = OraclePredictor(cfg, seed=collect_cfg.seed)
     for start in range(0, len(seeds), collect_cfg.batch_episodes):
-        rec = _FrameRecorder(cfg, collect_cfg.frame_stride)
-        run_episodes(cfg, planner, oracle, seeds[start:start + collect_cfg.batch_episodes], collect_cfg.oracle_k,
+        chunk = seeds[start:start + collect_cfg.batch_episodes]
+        rec = _FrameRecorder(cfg, collect_cfg.frame_stride, chunk)
+        run_episodes(cfg, planner, oracle, chunk, collect_cfg.oracle_k,
                      on_episode_done=on_episode_done, recorder=rec)
         frames.extend(rec.frames)
     if not frames:

@@ -76,7 +76,7 @@ from capo.predictors.base import Predictor, check_futures
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
 from capo.seeds import episode_list
-from planners.base import as_planner
+from planners.base import Planner, as_planner
 from scenarios.base import ScenarioConfig, Simulation
 
 __all__ = ["KEYS", "COUNT_KEYS", "DiagnoseConfig", "DiagnosticFrames", "diagnose", "diagnostic_frames",
@@ -248,7 +248,7 @@ def _planner_spec(planner: Any) -> dict[str, Any] | None:
         return None
 
 
-def record_frames(cfg: ScenarioConfig, planner: Any, n_frames: int, seed: int = 0,
+def record_frames(cfg: ScenarioConfig, planner: Planner, n_frames: int, seed: int = 0,
                   diag: DiagnoseConfig | None = None) -> DiagnosticFrames:
     """Record ``n_frames`` frames with at least one valid agent (no cache); see :func:`diagnostic_frames`.
 
@@ -289,7 +289,7 @@ def record_frames(cfg: ScenarioConfig, planner: Any, n_frames: int, seed: int = 
     return DiagnosticFrames(data, arrays["oracle"], weights, arrays["episode"], meta)
 
 
-def oracle_weights(planner: Any, data: FrameDataset, oracle_samples: Tensor, chunk: int = 256) -> Tensor:
+def oracle_weights(planner: Planner, data: FrameDataset, oracle_samples: Tensor, chunk: int = 256) -> Tensor:
     """Counterfactual weights ``[F, N]`` (m/s^2, ``reduce="max"``) of ``planner`` with the oracle's samples.
 
     Non-finite weights become 0.
@@ -302,7 +302,7 @@ def oracle_weights(planner: Any, data: FrameDataset, oracle_samples: Tensor, chu
     return torch.cat(out) if out else torch.zeros(0, data.mask.shape[1])
 
 
-def diagnostic_frames(cfg: ScenarioConfig, planner: Any, n_frames: int, seed: int = 0, root: Path | None = None,
+def diagnostic_frames(cfg: ScenarioConfig, planner: Planner, n_frames: int, seed: int = 0, root: Path | None = None,
                       planner_spec: dict[str, Any] | None = None,
                       diag: DiagnoseConfig | None = None) -> DiagnosticFrames:
     """Held-out frames of ``cfg`` (the test configuration) for :func:`diagnose`, cached under ``root``.
@@ -332,7 +332,7 @@ def diagnostic_frames(cfg: ScenarioConfig, planner: Any, n_frames: int, seed: in
     return frames
 
 
-def fitted_constant_velocity(scenario: str, planner: Any, planner_spec: dict[str, Any],
+def fitted_constant_velocity(scenario: str, planner: Planner, planner_spec: dict[str, Any],
                              collect: CollectConfig | None = None, root: Path | str = Path("capo-results") / "datasets",
                              window: int = 2) -> ConstantVelocityPredictor:
     """A constant-velocity predictor whose spread is fitted on the planner's *training*-configuration expert data.
@@ -367,7 +367,7 @@ def _draw(predictor: Predictor, batch: SceneBatch, k: int, stored: Tensor | None
 
 
 @torch.no_grad()
-def diagnose(planner: Any, predictor: Predictor, frames: DiagnosticFrames, k_min_ade: int = 10, seed: int = 0,
+def diagnose(planner: Planner, predictor: Predictor, frames: DiagnosticFrames, k_min_ade: int = 10, seed: int = 0,
              k_plan: int = 1, brake_margin: float = 1.0, chunk: int = 256) -> dict[str, float]:
     """Score ``predictor`` on ``frames``: the :data:`KEYS` metrics plus :data:`COUNT_KEYS` (module docstring).
 
@@ -456,7 +456,7 @@ def diagnose(planner: Any, predictor: Predictor, frames: DiagnosticFrames, k_min
 # --- the command ------------------------------------------------------------------------------
 
 
-def diagnose_model(planner: Any, planner_spec: dict[str, Any], model: Predictor, scenario: str = "jaywalk",
+def diagnose_model(planner: Planner, planner_spec: dict[str, Any], model: Predictor, scenario: str = "jaywalk",
                    root: Path | str = "capo-results", n_frames: int = 200, seed: int = 0,
                    collect: CollectConfig | None = None, diag: DiagnoseConfig | None = None,
                    k_min_ade: int = 10) -> dict[str, float]:

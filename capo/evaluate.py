@@ -141,7 +141,7 @@ class Recorder(Protocol):
     def finish(self, sim: Simulation) -> None: ...
 
 
-def run_episodes(cfg: ScenarioConfig, planner: Any, predictor: Predictor, seeds: Sequence[int], k: int,
+def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, seeds: Sequence[int], k: int,
                  on_episode_done: Callable[[int], None] | None = None,
                  recorder: Recorder | None = None) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
@@ -215,7 +215,7 @@ def run_episodes(cfg: ScenarioConfig, planner: Any, predictor: Predictor, seeds:
             for e in range(n)]
 
 
-def _score(item: _Pending, realised: Tensor, planner: Any, bounds: tuple[float, float], brake: float,
+def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[float, float], brake: float,
            acc: _Accumulator) -> None:
     """ADE/FDE of the predictions of one step and the control error against the realised futures."""
     inp, mask = item.inp, item.inp.mask

@@ -1,21 +1,30 @@
-"""Training loop: Adam on one objective, early stopping on a held-out split, best state kept.
+"""Training loop: Adam on one objective for a fixed budget, held-out scoring, one documented selection rule.
 
-Model selection (``select_on="auto"``, the default): after every epoch the held-out
-frames are scored under ``torch.no_grad`` with a fixed RNG seed (the same samples every
-epoch). Objectives whose ``metric_key`` names a real quantity (``control_error``: the
-actual control error, not its score-function surrogate) are selected on it; every
-likelihood-type objective, weighted ones included, is selected on the held-out NLL.
-A weighted objective's own loss is no selection criterion: its weights move with the
-model (an untrained flow with wide samples gets large weights and so a very negative
-weighted loss), which made the untrained initial state "win" in the first grids.
-``select_on="objective"`` restores selection on the objective's metric, ``"nll"``
-forces the NLL. The initial state is never kept: at least one epoch is trained.
+Budget: ``steps > 0`` trains exactly that many optimisation steps (reshuffling the
+training frames every pass), so every arm of a comparison gets the same number of
+updates; ``steps = 0`` trains ``epochs`` passes. A step whose loss or gradient norm is not
+finite is skipped; it still counts against the budget.
+
+Held-out scoring runs every ``eval_every`` steps (every epoch when 0) under
+``torch.no_grad`` with a fixed RNG seed, on episodes held out from training (the split is
+by episode, :meth:`capo.data.FrameDataset.split`). It gives the learning curve and, for
+some rules, the selection. Selection rules (``select_on``):
+
+- ``"last"``: the final state. No arm is selected by a criterion it optimises, and the
+  held-out frames are used for the curve only. The rule of the fair presets.
+- ``"nll"``: the scored state with the lowest held-out NLL (the baseline's own criterion).
+- ``"objective"``: the scored state with the lowest held-out value of the objective's
+  ``metric_key``.
+- ``"auto"``: ``"objective"`` for objectives whose ``metric_key`` is a real quantity
+  (``control_error``), else ``"nll"`` (the rule of the first grids, kept for comparison).
+
+For the best-state rules the untrained state is never kept, and ``patience`` scorings
+without improvement stop training early.
 
 Determinism: for a given seed on a given machine two runs give identical parameters
 (``torch.manual_seed``, a ``torch.Generator`` for shuffling, a forked RNG for held-out
 scoring, ``torch.use_deterministic_algorithms(True, warn_only=True)`` while training).
-A step whose loss or gradient norm is not finite is skipped and counted. Agent slots
-masked in every scene of a batch are dropped before the objective sees it.
+Agent slots masked in every scene of a batch are dropped before the objective sees it.
 """
 
 from __future__ import annotations
@@ -40,33 +49,48 @@ _AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Options of :func:`train`."""
+    """Options of :func:`train` (and the grid's ``[train]`` table)."""
 
-    epochs: int = 20  # [epochs] at most
+    epochs: int = 20  # [passes] the budget when ``steps`` is 0
+    steps: int = 0  # [optimisation steps] the exact budget when > 0 (equal for every arm)
+    eval_every: int = 0  # [steps] held-out scoring interval when ``steps`` > 0; 0: every pass
     batch_size: int = 64  # [frames]
     lr: float = 1e-3  # Adam step size
-    holdout: float = 0.2  # [-] fraction of frames held out for model selection
-    patience: int = 3  # [epochs] without held-out improvement before stopping
+    holdout: float = 0.2  # [-] fraction of *episodes* held out for scoring
+    patience: int = 3  # [scorings] without held-out improvement before stopping (best-state rules)
     k: int | None = 10  # [samples] per agent of cf_mean / cf_max / control_error (the objective's
     # ``samples_option``; grad_pred keeps its own k, its finite differences scale with it); None: keep
     grad_clip: float | None = 1.0  # max global gradient norm; None disables
     seed: int = 0
     weight_decay: float = 0.0  # Adam L2 coefficient
     max_frames: int = 0  # [frames] train on a subset (seeded by ``seed``) of at most this many; 0 = all
-    select_on: Literal["auto", "objective", "nll"] = "auto"
+    select_on: Literal["auto", "objective", "nll", "last"] = "auto"
     deterministic: bool = True  # torch.use_deterministic_algorithms while training
     hidden: int = 64  # width of the predictor built for training (capo.grid.cells)
+    init: Literal["scratch", "pretrained"] = "scratch"  # grid arms start from init or a shared NLL pretraining
+    pretrain_steps: int = 0  # [optimisation steps] of that NLL pretraining, once per (planner, seed, model)
 
     def __post_init__(self) -> None:
-        checks = [("epochs", self.epochs >= 0, ">= 0"), ("batch_size", self.batch_size >= 1, ">= 1"),
+        checks = [("epochs", self.epochs >= 0, ">= 0"), ("steps", self.steps >= 0, ">= 0"),
+                  ("eval_every", self.eval_every >= 0, ">= 0"), ("batch_size", self.batch_size >= 1, ">= 1"),
                   ("patience", self.patience >= 1, ">= 1"), ("lr", self.lr > 0, "> 0"),
                   ("holdout", 0.0 < self.holdout < 1.0, "in (0, 1)"),
                   ("k", self.k is None or self.k >= 1, ">= 1"), ("max_frames", self.max_frames >= 0, ">= 0"),
                   ("hidden", self.hidden >= 1, ">= 1"),
-                  ("select_on", self.select_on in ("auto", "objective", "nll"), "'auto', 'objective' or 'nll'")]
+                  ("select_on", self.select_on in ("auto", "objective", "nll", "last"),
+                   "'auto', 'objective', 'nll' or 'last'"),
+                  ("init", self.init in ("scratch", "pretrained"), "'scratch' or 'pretrained'"),
+                  ("pretrain_steps", self.pretrain_steps >= 0 and (self.init == "scratch" or self.pretrain_steps > 0),
+                   ">= 1 with init='pretrained'")]
         for name, ok, rule in checks:
             if not ok:
                 raise ValueError(f"{name} must be {rule}, got {getattr(self, name)!r}")
+
+    def describe(self) -> str:
+        """The budget, start and selection rule in words (for reports)."""
+        budget = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
+        start = f"from a {self.pretrain_steps}-step NLL pretraining" if self.init == "pretrained" else "from scratch"
+        return f"{budget} of batch {self.batch_size}, lr {self.lr:g}, {start}, selection: {self.select_on}"
 
 
 @dataclass
@@ -131,13 +155,15 @@ def evaluate(objective: Objective, model: nn.Module, data: FrameDataset, batch_s
 
 def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: TrainConfig | None = None,
           on_epoch: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
-    """Train ``model`` on ``dataset`` with ``objective``; returns the best held-out state.
+    """Train ``model`` on ``dataset`` with ``objective`` for the configured budget; returns the selected state.
 
-    Log row keys: ``epoch, loss`` (mean training loss), ``heldout_loss`` (selection metric),
-    ``heldout_nll``, the averaged training terms present (``nll, w_mean, w_max,
-    w_zero_frac, control_error, ...``), ``planner_calls`` (training),
-    ``heldout_planner_calls``, ``estimator``, ``skipped_steps``, ``steps``, ``wall_time`` [s] (the
-    training pass), ``heldout_time`` [s], ``stats`` (a copy of the objective's cumulative counters).
+    One log row per held-out scoring: ``epoch`` (scoring index, from 1), ``step`` (optimisation
+    steps so far), ``loss`` (mean training loss since the last row), ``heldout_loss`` (the
+    objective's metric), ``heldout_nll``, the averaged training terms present (``nll, w_mean,
+    w_max, w_zero_frac, control_error, ...``), ``planner_calls`` (training),
+    ``heldout_planner_calls``, ``estimator``, ``skipped_steps``, ``steps`` (applied since the
+    last row), ``wall_time`` [s] (training), ``heldout_time`` [s], ``stats`` (the objective's
+    cumulative counters).
     """
     cfg = cfg or TrainConfig()
     with _determinism(cfg.deterministic):
@@ -152,58 +178,97 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
         optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         shuffle = torch.Generator().manual_seed(cfg.seed)
         held_seed = cfg.seed + _HELDOUT_SEED_OFFSET
+        rule = cfg.select_on
+        if rule == "auto":
+            rule = "objective" if objective.metric_key != "loss" else "nll"
 
-        on_metric = cfg.select_on == "objective" or (cfg.select_on == "auto" and objective.metric_key != "loss")
-
-        def score() -> dict[str, float]:
-            s = evaluate(objective, model, held, cfg.batch_size, held_seed)
-            s["select"] = s["metric"] if on_metric else s["nll"]
-            return s
-
+        per_pass = math.ceil(len(train_set) / cfg.batch_size)
+        budget = cfg.steps if cfg.steps else cfg.epochs * per_pass
+        every = (cfg.eval_every or per_pass) if cfg.steps else per_pass
         best = math.inf  # the untrained state is never selected
         best_state, best_epoch, stale = copy.deepcopy(model.state_dict()), 0, 0
         log: list[dict[str, Any]] = []
-        for epoch in range(1, cfg.epochs + 1):
-            start = time.perf_counter()
-            model.train()
-            calls = objective.stats["planner_calls"]
-            sums: dict[str, float] = {}
-            steps = skipped = 0
-            for idx in _batches(len(train_set), cfg.batch_size, shuffle):
-                loss, terms = objective.loss(model, trimmed(train_set.batch(idx)))
-                if not torch.isfinite(loss) or not loss.requires_grad:
-                    skipped += 1
-                    continue
+        attempted = 0
+        window = _Window(objective)
+        batches = _endless_batches(len(train_set), cfg.batch_size, shuffle)
+        model.train()
+        while attempted < budget:
+            idx = next(batches)
+            attempted += 1
+            loss, terms = objective.loss(model, trimmed(train_set.batch(idx)))
+            applied = torch.isfinite(loss) and loss.requires_grad
+            if applied:
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip is not None:
                     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                    if not torch.isfinite(norm):
-                        skipped += 1
-                        continue
-                optimiser.step()
-                steps += 1
-                for key in _AVERAGED:
-                    if key in terms:
-                        sums[key] = sums.get(key, 0.0) + terms[key]
-            train_calls = objective.stats["planner_calls"] - calls
-            wall = time.perf_counter() - start
-            held_scores = score()
-            row: dict[str, Any] = {"epoch": epoch, **{k: v / max(steps, 1) for k, v in sums.items()},
+                    applied = bool(torch.isfinite(norm))
+                if applied:
+                    optimiser.step()
+            window.add(terms if applied else None)
+            if attempted % every and attempted < budget:
+                continue
+            wall = window.elapsed()
+            held_start = time.perf_counter()
+            held_scores = evaluate(objective, model, held, cfg.batch_size, held_seed)
+            model.train()
+            row: dict[str, Any] = {"epoch": len(log) + 1, "step": attempted, **window.means(),
                                    "heldout_loss": held_scores["metric"], "heldout_nll": held_scores["nll"],
-                                   "planner_calls": train_calls,
+                                   "planner_calls": window.planner_calls(),
                                    "heldout_planner_calls": int(held_scores["planner_calls"]),
-                                   "estimator": objective.estimator, "steps": steps, "skipped_steps": skipped,
-                                   "wall_time": wall, "heldout_time": time.perf_counter() - start - wall,
-                                   "stats": dict(objective.stats)}
+                                   "estimator": objective.estimator, "steps": window.steps,
+                                   "skipped_steps": window.skipped, "wall_time": wall,
+                                   "heldout_time": time.perf_counter() - held_start, "stats": dict(objective.stats)}
             log.append(row)
-            if math.isfinite(held_scores["select"]) and held_scores["select"] < best:
-                best, best_state, best_epoch, stale = held_scores["select"], copy.deepcopy(model.state_dict()), epoch, 0
-            else:
-                stale += 1
+            window = _Window(objective)
             if on_epoch is not None:
                 on_epoch(row)
-            if stale >= cfg.patience:
-                break
-        model.load_state_dict(best_state)
+            if rule == "last":
+                continue
+            select = held_scores["metric"] if rule == "objective" else held_scores["nll"]
+            if math.isfinite(select) and select < best:
+                best, best_state, best_epoch, stale = select, copy.deepcopy(model.state_dict()), row["epoch"], 0
+            else:
+                stale += 1
+                if stale >= cfg.patience:
+                    break
+        if rule == "last":
+            best_epoch = len(log)
+        else:
+            model.load_state_dict(best_state)
     return TrainResult(model=model, log=log, best_epoch=best_epoch)
+
+
+def _endless_batches(n: int, size: int, generator: torch.Generator) -> Iterator[Tensor]:
+    """Batches of a fresh shuffle per pass, for ever."""
+    while True:
+        yield from _batches(n, size, generator)
+
+
+class _Window:
+    """Training terms and counters between two held-out scorings."""
+
+    def __init__(self, objective: Objective) -> None:
+        self.objective = objective
+        self.calls = objective.stats["planner_calls"]
+        self.start = time.perf_counter()
+        self.sums: dict[str, float] = {}
+        self.steps = self.skipped = 0
+
+    def add(self, terms: dict[str, float] | None) -> None:
+        if terms is None:
+            self.skipped += 1
+            return
+        self.steps += 1
+        for key in _AVERAGED:
+            if key in terms:
+                self.sums[key] = self.sums.get(key, 0.0) + terms[key]
+
+    def means(self) -> dict[str, float]:
+        return {k: v / max(self.steps, 1) for k, v in self.sums.items()}
+
+    def planner_calls(self) -> int:
+        return int(self.objective.stats["planner_calls"] - self.calls)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start

@@ -344,7 +344,7 @@ def test_control_error_gradient_is_unbiased(differentiable: bool) -> None:
 def tiny_dataset(frames: int = 12) -> FrameDataset:
     b = make_batch(b=frames, n=3, t=T, p=P, seed=3)
     return FrameDataset(ego=b.ego, ego_past=b.ego_past, ego_future=b.ego_future, agents_past=b.agents_past,
-                        agents_future=b.agents_future, mask=b.mask, road=b.road)
+                        agents_future=b.agents_future, mask=b.mask, episode=torch.arange(frames), road=b.road)
 
 
 def test_train_runs_logs_and_is_deterministic() -> None:

@@ -19,6 +19,7 @@ from typing import Any, Callable, Literal
 from capo.data import CollectConfig
 from capo.grid.config import EvalConfig, GridConfig
 from capo.train import TrainConfig
+from planners.base import Planner
 
 # Every cell and collection runs single-threaded: torch's reductions depend on the thread
 # count, and rows must not depend on the executor or the number of workers.
@@ -73,13 +74,18 @@ def planner_spec_json(name: str) -> str:
 
 def make_cell(cfg: GridConfig, planner: str, objective: str, seed: int, spec_json: str | None = None) -> Cell:
     """The trained cell (planner, objective, seed) of a grid config."""
+    # Independent data per seed: the collection seed is the training seed.
     return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json or planner_spec_json(planner),
-                objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=cfg.collect,
+                objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=replace(cfg.collect, seed=seed),
                 train=replace(cfg.train, seed=seed))
 
 
 def cell_configs(cfg: GridConfig) -> list[Cell]:
     """Every cell of the grid: per planner, its baselines (seed-independent) then objectives x seeds."""
+    from capo.seeds import assert_disjoint, episode_list
+
+    assert_disjoint(episode_list("test", cfg.eval.seed, cfg.eval.episodes),
+                    *(episode_list("collect", seed, cfg.collect.episodes) for seed in cfg.seeds))
     cells = []
     for planner in cfg.planners:
         spec = planner_spec_json(planner)
@@ -118,6 +124,60 @@ def collect_task(cell: Cell, root: str, on_episode_done: Callable[[int], None] |
     return str(path)
 
 
+PRETRAIN_OBJECTIVE = {"r2p2": "nll", "attention": "attention"}  # plain likelihood of each model family
+
+
+def _model_family(objective: str) -> str:
+    from capo.registry import OBJECTIVES
+
+    return OBJECTIVES.get(objective).predictor
+
+
+def pretrain_path(cell: Cell, root: Path) -> Path:
+    """Where the shared NLL pretraining of this cell's (planner, seed, model family) lives."""
+    from capo.store import cell_hash
+
+    family = _model_family(cell.objective)
+    t = cell.train
+    key = cell_hash({"dataset": dataset_path(cell, root).name, "family": family, "seed": t.seed,
+                     "steps": t.pretrain_steps, "batch_size": t.batch_size, "lr": t.lr, "hidden": t.hidden,
+                     "holdout": t.holdout, "max_frames": t.max_frames, "grad_clip": t.grad_clip,
+                     "weight_decay": t.weight_decay})
+    return Path(root) / "pretrained" / f"{cell.planner}-{family}-s{t.seed}-{key}.safetensors"
+
+
+def pretrain_task(cell: Cell, root: str) -> str:
+    """Train (or reuse) the NLL pretraining every arm of ``cell``'s (planner, seed, family) starts from."""
+    import torch
+
+    from capo.data import FrameDataset
+    from capo.objectives import build_objective
+    from capo.predictors.checkpoint import save_predictor
+    from capo.registry import PREDICTORS, planner_from_spec
+    from capo.scenarios import scenario_config
+    from capo.train import train
+
+    torch.set_num_threads(CELL_THREADS)
+    path = pretrain_path(cell, Path(root))
+    if path.exists():
+        return str(path)
+    data_path = dataset_path(cell, Path(root))
+    if not data_path.exists():
+        collect_task(cell, root)
+    family = _model_family(cell.objective)
+    objective = build_objective(PRETRAIN_OBJECTIVE[family], planner_from_spec(cell.planner_spec))
+    model = PREDICTORS.create(family, scenario=scenario_config(cell.scenario, "train"), seed=cell.seed,
+                              hidden=cell.train.hidden)
+    cfg = replace(cell.train, steps=cell.train.pretrain_steps, select_on="last", init="scratch", pretrain_steps=0)
+    train(objective, model, FrameDataset.load(data_path), cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.safetensors")
+    save_predictor(model, tmp)
+    tmp.with_suffix(".json").replace(path.with_suffix(".json"))
+    tmp.replace(path)  # the weights last: their presence means the sidecar is there too
+    return str(path)
+
+
 @dataclass
 class CellResult:
     cell: Cell
@@ -137,7 +197,7 @@ class Trained:
     artifacts: dict[str, str]
 
 
-def train_cell(cell: Cell, root: Path, planner: Any = None,
+def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
                on_epoch: Callable[[dict[str, Any]], None] | None = None) -> Trained:
     """Train the cell's predictor on its planner's dataset and save the checkpoint."""
     from capo.data import FrameDataset
@@ -154,9 +214,15 @@ def train_cell(cell: Cell, root: Path, planner: Any = None,
         collect_task(cell, str(root))
     data = FrameDataset.load(data_path)
     objective = build_objective(cell.objective, planner)
-    notes = [{"note": text} for text in getattr(objective, "notes", [])]
-    model = PREDICTORS.create(objective.predictor, scenario=scenario_config(cell.scenario, "train"), seed=cell.seed,
-                              hidden=cell.train.hidden)
+    notes = [{"note": text} for text in objective.notes]
+    if cell.train.init == "pretrained":
+        from capo.predictors.checkpoint import load_predictor
+
+        model = load_predictor(pretrain_task(cell, str(root)))
+        notes.append({"note": f"started from the shared NLL pretraining {pretrain_path(cell, root).name}"})
+    else:
+        model = PREDICTORS.create(objective.predictor, scenario=scenario_config(cell.scenario, "train"),
+                                  seed=cell.seed, hidden=cell.train.hidden)
     result = train(objective, model, data, cell.train, on_epoch=on_epoch)
     ckpt = root / "checkpoints" / f"{cell.planner}-{cell.objective}-s{cell.seed}-{cell.hash}.safetensors"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
@@ -195,4 +261,4 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
 
 
 __all__ = ["CELL_THREADS", "Cell", "CellResult", "Trained", "make_cell", "cell_configs", "dataset_path",
-           "collect_task", "train_cell", "run_cell", "planner_spec_json"]
+           "collect_task", "pretrain_path", "pretrain_task", "train_cell", "run_cell", "planner_spec_json"]

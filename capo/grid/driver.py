@@ -1,7 +1,8 @@
 """The grid driver: run every cell not already in the store, write results as cells finish.
 
 Only this process writes the store; workers return :class:`~capo.grid.cells.CellResult`s.
-Phase 1 collects one dataset per planner with trained cells to run; phase 2 runs the cells.
+Phase 1 collects one dataset per (planner, seed) with trained cells to run, phase 2 trains the
+shared NLL pretrainings (``train.init = "pretrained"``), phase 3 runs the cells.
 """
 
 from __future__ import annotations
@@ -11,7 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from capo.grid.cells import CELL_THREADS, CellResult, cell_configs, collect_task, dataset_path, run_cell
+from capo.grid.cells import (
+    CELL_THREADS,
+    CellResult,
+    cell_configs,
+    collect_task,
+    dataset_path,
+    pretrain_path,
+    pretrain_task,
+    run_cell,
+)
 from capo.grid.config import GridConfig
 from capo.grid.executors import make_executor
 from capo.progress import Progress
@@ -53,10 +63,15 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                 bar.print(f"[bold]grid[/]: {len(cells)} cells, {skipped} already done (skipped), {len(todo)} to run")
                 bar.add("cells", "cells", len(todo))
                 bar.add("episodes", "episodes", sum(c.eval.episodes for c in todo))
-                needed = {c.planner: c for c in todo if c.kind == "trained"}
-                missing = [c for c in needed.values() if not dataset_path(c, out).exists()]
+                trained = [c for c in todo if c.kind == "trained"]
+                datasets = {dataset_path(c, out): c for c in trained}
+                missing = [c for p, c in datasets.items() if not p.exists()]
                 for path in ex.map_unordered(collect_task, [(c, str(out)) for c in missing]):
                     bar.print(f"  dataset {Path(path).name}")
+                starts = {pretrain_path(c, out): c for c in trained if c.train.init == "pretrained"}
+                missing = [c for p, c in starts.items() if not p.exists()]
+                for path in ex.map_unordered(pretrain_task, [(c, str(out)) for c in missing]):
+                    bar.print(f"  pretrained {Path(path).name}")
                 for c in todo:
                     store.mark_running(c.to_dict())
                 # Episode progress can only be reported from this process.
