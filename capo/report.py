@@ -219,27 +219,34 @@ PROTOCOL_FIELDS: tuple[tuple[str, str], ...] = (
     ("k_test_oracle", "K at test, oracle"),
 )
 _TRAIN_KEYS = ("budget", "batch_size", "lr", "start", "selection", "k_train", "seeds")
-_SELECTION = {"auto": "held-out NLL; held-out control error for objectives whose metric is the control error",
-              "objective": "the objective's held-out metric", "nll": "held-out NLL"}
+_SELECTION = {"auto": "the best held-out state, on the control error for objectives whose metric is the control "
+                      "error, else on the NLL",
+              "objective": "the best held-out state on the objective's metric",
+              "nll": "the best held-out state on the NLL",
+              "last": "the final state (held-out frames score the learning curve only)"}
 
 
 def _budget(train: Mapping[str, Any]) -> str:
+    """``N steps`` or ``N epochs``; "at most" with early stopping (every rule but ``last``)."""
     steps = int(train.get("steps") or 0)
     if steps > 0:
-        return f"{steps} step{'s' * (steps != 1)}"
-    epochs = train.get("epochs")
-    if epochs is None:
+        text = f"{steps} step{'s' * (steps != 1)}"
+    elif train.get("epochs") is not None:
+        epochs = int(train["epochs"])
+        text = f"{epochs} epoch{'s' * (epochs != 1)}"
+    else:
         return "not recorded"
     patience = train.get("patience")
-    return (f"{epochs} epoch{'s' * (epochs != 1)}"
-            + (f" at most (early stopping, patience {patience})" if patience is not None else ""))
+    if train.get("select_on") == "last" or patience is None:
+        return text
+    return f"{text} at most (early stopping, patience {patience})"
 
 
 def _start(train: Mapping[str, Any]) -> str:
     init = str(train.get("init") or "scratch")  # stores before train.init trained from scratch
     if init == "pretrained":
         steps = train.get("pretrain_steps")
-        return f"pretrained ({steps} pretraining steps)" if steps is not None else "pretrained"
+        return f"pretrained ({steps} NLL pretraining steps)" if steps is not None else "pretrained"
     return init
 
 
@@ -247,9 +254,9 @@ def _selection(train: Mapping[str, Any]) -> str:
     rule = train.get("select_on")
     if rule is None:
         return "not recorded"
-    text = f"{rule}: best epoch on {_SELECTION[rule]}" if rule in _SELECTION else str(rule)
+    text = f"{rule}: {_SELECTION[rule]}" if rule in _SELECTION else str(rule)
     holdout = train.get("holdout")
-    return text + (f" ({100 * float(holdout):g}% of frames held out)" if holdout is not None else "")
+    return text + (f" ({100 * float(holdout):g}% held out)" if holdout is not None else "")
 
 
 def cell_protocol(config: Mapping[str, Any]) -> dict[str, str]:

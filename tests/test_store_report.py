@@ -422,8 +422,10 @@ def test_protocol_in_every_format(tmp_path: Path) -> None:
     report = build_report(rows, runs=configs)
     p = report.protocol
     assert p is not None
-    assert p["budget"] == ("500 steps",) and p["start"] == ("pretrained (200 pretraining steps)",)
-    assert p["selection"][0].startswith("auto: best epoch on held-out NLL") and "20% of frames" in p["selection"][0]
+    budget = "500 steps at most (early stopping, patience 3)"  # a best-state rule stops early
+    assert p["budget"] == (budget,) and p["start"] == ("pretrained (200 NLL pretraining steps)",)
+    assert p["selection"] == ("auto: the best held-out state, on the control error for objectives whose metric is "
+                              "the control error, else on the NLL (20% held out)",)
     assert p["seeds"] == ("0", "1") and p["batch_size"] == ("64",) and p["lr"] == ("0.001",)
     assert p["k_train"] == ("10",) and p["test_episodes"] == ("40",)
     assert (p["k_test_learned"], p["k_test_oracle"]) == (("1",), ("5",))
@@ -432,24 +434,24 @@ def test_protocol_in_every_format(tmp_path: Path) -> None:
     (oracle,) = [pc for pc in report.paired["idm"] if pc.objective == "oracle"]
     assert oracle.baseline and oracle.seeds == 2  # known a baseline from its config
     md = to_markdown(report)
-    for text in ("| Training budget | 500 steps |", "| Start | pretrained (200 pretraining steps) |",
-                 "| Selection rule | auto: best epoch on held-out NLL", "| K at test, oracle | 5 |",
+    for text in (f"| Training budget | {budget} |", "| Start | pretrained (200 NLL pretraining steps) |",
+                 "| Selection rule | auto: the best held-out state", "| K at test, oracle | 5 |",
                  "| Training seeds | 0, 1 |", "| Test episodes per cell | 40 |"):
         assert text in md, text
     tex = to_latex(report)
-    assert r"Training budget & 500 steps \\" in tex and "Start & pretrained (200 pretraining steps)" in tex
-    assert "Selection rule & auto: best epoch on held-out NLL" in tex
+    assert rf"Training budget & {budget} \\" in tex and "Start & pretrained (200 NLL pretraining steps)" in tex
+    assert "Selection rule & auto: the best held-out state" in tex
     by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
-    assert by_obj["cf_max"]["protocol_budget"] == "500 steps" and by_obj["cf_max"]["protocol_seeds"] == "0, 1"
+    assert by_obj["cf_max"]["protocol_budget"] == budget and by_obj["cf_max"]["protocol_seeds"] == "0, 1"
     assert by_obj["oracle"]["protocol_budget"] == "" and by_obj["oracle"]["protocol_k_test_oracle"] == "5"
     data = json.loads(json.dumps(to_json(report), allow_nan=False))
-    assert data["protocol"]["budget"] == {"label": "Training budget", "values": ["500 steps"]}
-    assert data["tables"]["idm"]["cf_max"]["protocol"]["start"] == "pretrained (200 pretraining steps)"
+    assert data["protocol"]["budget"] == {"label": "Training budget", "values": [budget]}
+    assert data["tables"]["idm"]["cf_max"]["protocol"]["start"] == "pretrained (200 NLL pretraining steps)"
     from rich.console import Console
     console = Console(file=io.StringIO(), width=200)
     console.print(to_terminal(report))
     text = console.file.getvalue()
-    assert "Training budget" in text and "500 steps" in text and "pretrained (200 pretraining steps)" in text
+    assert "Training budget" in text and "500 steps" in text and "pretrained (200 NLL pretraining steps)" in text
 
 
 def test_protocol_of_an_older_store_and_epochs(tmp_path: Path) -> None:
@@ -465,6 +467,10 @@ def test_protocol_of_an_older_store_and_epochs(tmp_path: Path) -> None:
     assert p is not None and p["budget"] == ("20 epochs at most (early stopping, patience 3)",)
     assert p["start"] == ("scratch",) and p["lr"] == ("0.001", "0.0003")
     assert "| Learning rate | 0.001, 0.0003 |" in to_markdown(report)
+    last = build_report(rows, runs=[_cell_config("nll", 0, select_on="last", steps=300)])
+    assert last.protocol is not None and last.protocol["budget"] == ("300 steps",)  # exact: no early stopping
+    assert last.protocol["selection"] == ("last: the final state (held-out frames score the learning curve only) "
+                                          "(20% held out)",)
     assert report.row("idm", "nll").protocol["lr"] == "0.001, 0.0003"
 
 
