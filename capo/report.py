@@ -236,6 +236,9 @@ def _budget(train: Mapping[str, Any]) -> str:
         text = f"{epochs} epoch{'s' * (epochs != 1)}"
     else:
         return "not recorded"
+    every = int(train.get("eval_every") or 0)
+    if steps > 0 and every > 0:
+        text += f" (held-out scoring every {every} steps)"
     patience = train.get("patience")
     if train.get("select_on") == "last" or patience is None:
         return text
@@ -256,7 +259,7 @@ def _selection(train: Mapping[str, Any]) -> str:
         return "not recorded"
     text = f"{rule}: {_SELECTION[rule]}" if rule in _SELECTION else str(rule)
     holdout = train.get("holdout")
-    return text + (f" ({100 * float(holdout):g}% held out)" if holdout is not None else "")
+    return text + (f"; {100 * float(holdout):g}% held out" if holdout is not None else "")
 
 
 def cell_protocol(config: Mapping[str, Any]) -> dict[str, str]:

@@ -425,7 +425,7 @@ def test_protocol_in_every_format(tmp_path: Path) -> None:
     budget = "500 steps at most (early stopping, patience 3)"  # a best-state rule stops early
     assert p["budget"] == (budget,) and p["start"] == ("pretrained (200 NLL pretraining steps)",)
     assert p["selection"] == ("auto: the best held-out state, on the control error for objectives whose metric is "
-                              "the control error, else on the NLL (20% held out)",)
+                              "the control error, else on the NLL; 20% held out",)
     assert p["seeds"] == ("0", "1") and p["batch_size"] == ("64",) and p["lr"] == ("0.001",)
     assert p["k_train"] == ("10",) and p["test_episodes"] == ("40",)
     assert (p["k_test_learned"], p["k_test_oracle"]) == (("1",), ("5",))
@@ -469,8 +469,11 @@ def test_protocol_of_an_older_store_and_epochs(tmp_path: Path) -> None:
     assert "| Learning rate | 0.001, 0.0003 |" in to_markdown(report)
     last = build_report(rows, runs=[_cell_config("nll", 0, select_on="last", steps=300)])
     assert last.protocol is not None and last.protocol["budget"] == ("300 steps",)  # exact: no early stopping
-    assert last.protocol["selection"] == ("last: the final state (held-out frames score the learning curve only) "
-                                          "(20% held out)",)
+    every = build_report(rows, runs=[_cell_config("nll", 0, select_on="last", steps=300, eval_every=50)])
+    assert every.protocol is not None
+    assert every.protocol["budget"] == ("300 steps (held-out scoring every 50 steps)",)
+    assert last.protocol["selection"] == ("last: the final state (held-out frames score the learning curve only); "
+                                          "20% held out",)
     assert report.row("idm", "nll").protocol["lr"] == "0.001, 0.0003"
 
 
