@@ -146,6 +146,12 @@ def pretrain_path(cell: Cell, root: Path) -> Path:
     return Path(root) / "pretrained" / f"{cell.planner}-{family}-s{t.seed}-{key}.safetensors"
 
 
+def timed(task: Callable[[Cell, str], str], cell: Cell, root: str) -> tuple[str, float]:
+    """``task(cell, root)`` and its wall time [s] (a module-level function, so workers can run it)."""
+    start = time.perf_counter()
+    return task(cell, root), time.perf_counter() - start
+
+
 def pretrain_task(cell: Cell, root: str) -> str:
     """Train (or reuse) the NLL pretraining every arm of ``cell``'s (planner, seed, family) starts from."""
     import torch
@@ -186,6 +192,8 @@ class CellResult:
     artifacts: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
     error: str | None = None
+    train_s: float = 0.0  # [s] training (0 for baselines)
+    eval_s: float = 0.0  # [s] closed-loop test episodes
 
 
 @dataclass
@@ -254,11 +262,14 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
         else:
             trained = train_cell(cell, Path(root), planner)
             k = cell.eval.k_learned
+        trained_at = time.perf_counter()
         rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done)
-        return CellResult(cell, rows, trained.log, trained.artifacts, time.perf_counter() - start)
+        done = time.perf_counter()
+        return CellResult(cell, rows, trained.log, trained.artifacts, done - start, train_s=trained_at - start,
+                          eval_s=done - trained_at)
     except Exception:  # noqa: BLE001 - one failing cell must not end the grid; it is recorded
         return CellResult(cell, [], wall_s=time.perf_counter() - start, error=traceback.format_exc())
 
 
 __all__ = ["CELL_THREADS", "Cell", "CellResult", "Trained", "make_cell", "cell_configs", "dataset_path",
-           "collect_task", "pretrain_path", "pretrain_task", "train_cell", "run_cell", "planner_spec_json"]
+           "collect_task", "pretrain_path", "pretrain_task", "timed", "train_cell", "run_cell", "planner_spec_json"]

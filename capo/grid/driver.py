@@ -7,6 +7,7 @@ shared NLL pretrainings (``train.init = "pretrained"``), phase 3 runs the cells.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,7 @@ from typing import Any, Sequence
 
 from capo.grid.cells import (
     CELL_THREADS,
+    Cell,
     CellResult,
     cell_configs,
     collect_task,
@@ -21,6 +23,7 @@ from capo.grid.cells import (
     pretrain_path,
     pretrain_task,
     run_cell,
+    timed,
 )
 from capo.grid.config import GridConfig
 from capo.grid.executors import make_executor
@@ -58,6 +61,7 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
         skipped = sum(h in done for h in hashes)
         failed: list[str] = []
         ex = make_executor(executor, workers, address)
+        stages = StageLog(out / "stages.jsonl")
         try:
             with Progress(progress) as bar:
                 bar.print(f"[bold]grid[/]: {len(cells)} cells, {skipped} already done (skipped), {len(todo)} to run")
@@ -66,12 +70,14 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                 trained = [c for c in todo if c.kind == "trained"]
                 datasets = {dataset_path(c, out): c for c in trained}
                 missing = [c for p, c in datasets.items() if not p.exists()]
-                for path in ex.map_unordered(collect_task, [(c, str(out)) for c in missing]):
-                    bar.print(f"  dataset {Path(path).name}")
+                for path, seconds in ex.map_unordered(timed, [(collect_task, c, str(out)) for c in missing]):
+                    bar.print(f"  dataset {Path(path).name} ({seconds:.0f} s)")
+                    stages.write("collect", path, seconds)
                 starts = {pretrain_path(c, out): c for c in trained if c.train.init == "pretrained"}
                 missing = [c for p, c in starts.items() if not p.exists()]
-                for path in ex.map_unordered(pretrain_task, [(c, str(out)) for c in missing]):
-                    bar.print(f"  pretrained {Path(path).name}")
+                for path, seconds in ex.map_unordered(timed, [(pretrain_task, c, str(out)) for c in missing]):
+                    bar.print(f"  pretrained {Path(path).name} ({seconds:.0f} s)")
+                    stages.write("pretrain", path, seconds)
                 for c in todo:
                     store.mark_running(c.to_dict())
                 # Episode progress can only be reported from this process.
@@ -79,10 +85,30 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                         for c in todo]
                 for result in ex.map_unordered(run_cell, args):
                     _record(store, result, failed)
+                    stages.write("train", result.cell.label, result.train_s, cell=result.cell)
+                    stages.write("eval", result.cell.label, result.eval_s, cell=result.cell)
                     _report_cell(bar, result, counted_episodes=ex.in_process)
         finally:
             ex.close()
     return GridSummary(len(cells), skipped, len(todo), failed, hashes, time.perf_counter() - start)
+
+
+class StageLog:
+    """Appends one JSON line per finished stage (collect, pretrain, train, eval) with its wall time [s]:
+    what ``benchmarks/grid.py`` breaks the grid's time down by."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def write(self, stage: str, what: str, seconds: float, cell: Cell | None = None) -> None:
+        entry: dict[str, Any] = {"stage": stage, "what": what if cell is not None else Path(what).name,
+                                 "wall_s": round(seconds, 3)}
+        if cell is not None:
+            entry.update(planner=cell.planner, objective=cell.objective, seed=cell.seed, kind=cell.kind)
+        else:
+            entry["planner"] = Path(what).name.split("-")[0]
+        with self.path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
 
 
 def _record(store: Any, result: CellResult, failed: list[str]) -> None:
