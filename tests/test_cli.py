@@ -120,11 +120,17 @@ def test_third_party_planner_entry_point(tmp_path):
     """))
     (pkg / "capo_brake_plugin" / "__init__.py").write_text(textwrap.dedent('''
         import torch
+        from planners.base import closest_conflict
         class GentleBrake:
-            """Always brakes gently."""
+            """Cruises, brakes gently for any predicted conflict within 30 m (a plain plugin class)."""
             differentiable = False
             def plan(self, inp):
-                return torch.full((inp.batch_size,), -1.0)
+                near = closest_conflict(inp, lateral_margin=0.3) < 30.0
+                return torch.where(near, -3.0, 1.0).to(inp.futures.dtype)
+            def plan_many(self, inp):  # optional capability, found by planners.base.as_planner
+                return self.plan(inp)
+            def spec(self):  # optional capability: how a worker rebuilds it
+                return {"name": "gentle_brake", "config": {}}
     '''))
     pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(pkg)]
     subprocess.run(pip, check=True)
@@ -135,6 +141,12 @@ def test_third_party_planner_entry_point(tmp_path):
         assert json.loads(res.stdout)["speed"] < 20.0
         listed = subprocess.run([sys.executable, "-m", "capo.cli", "planners"], capture_output=True, text=True)
         assert "gentle_brake" in listed.stdout
+        grid = subprocess.run([sys.executable, "-m", "capo.cli", "grid", "--preset", "smoke", "--out",
+                               str(tmp_path / "grid"), "--workers", "1", "--quiet", 'planners=["gentle_brake"]',
+                               "eval.episodes=2"], capture_output=True, text=True)
+        assert grid.returncode == 0, grid.stdout + grid.stderr
+        table = json.loads((tmp_path / "grid" / "table.json").read_text())
+        assert set(table["tables"]["gentle_brake"]) == {"nll", "cf_max", "constant_velocity"}
     finally:
         subprocess.run([sys.executable, "-m", "pip", "uninstall", "-q", "-y", "capo-brake-plugin"], check=False)
 
