@@ -139,10 +139,12 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
 
     with ResultStore(Path(out) / "results.sqlite") as store:
         rows = store.episodes()
+        runs = store.runs(status="done")
     if hashes is not None:
         keep = set(hashes)
         rows = [r for r in rows if r["cell_hash"] in keep]
-    return build_report(rows)
+        runs = [r for r in runs if r["cell_hash"] in keep]
+    return build_report(rows, runs=runs)
 
 
 __all__ = ["GridSummary", "run_grid", "report_grid"]
