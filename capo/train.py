@@ -44,7 +44,8 @@ from capo.data import FrameDataset
 from capo.objectives.base import Objective
 
 _HELDOUT_SEED_OFFSET = 7919  # the held-out RNG stream differs from the training one
-_AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "ego_nll", "unique_frac")
+_AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "ego_nll", "unique_frac",
+             "w_ess", "w_all_zero", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n")
 
 
 @dataclass(frozen=True)

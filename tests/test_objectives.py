@@ -30,9 +30,12 @@ T, P = 8, 3
 SCENARIO = replace(JaywalkConfig(), future_steps=T, past_steps=P)
 SMALL = {"control_error": {"k": 3}, "grad_pred": {"k": 2}, "cf_mean": {"k": 3}, "cf_max": {"k": 3}}
 WEIGHTED = ("grad_pred", "grad_true", "cf_mean", "cf_max", "attention_weight")
+WEIGHT_TERMS = {"w_mean", "w_max", "w_zero_frac", "w_all_zero", "w_ess", "w_max_over_mean", "event_lift",
+                "w_event_sum", "w_event_n", "w_other_sum", "w_other_n"}
+MAY_BE_NAN = {"w_max_over_mean", "event_lift"}  # undefined for all-zero weights / an empty group
 ESTIMATORS = {"nll": {"likelihood"}, "control_error": {"autograd", "score_function"},
-              "grad_pred": {"autograd", "sensitivity", "finite_difference"},
-              "grad_true": {"autograd", "sensitivity", "finite_difference"}, "cf_mean": {"counterfactual"},
+              "grad_pred": {"autograd", "sensitivity", "smoothed"},
+              "grad_true": {"autograd", "sensitivity", "smoothed"}, "cf_mean": {"counterfactual"},
               "cf_max": {"counterfactual"}, "attention": {"likelihood"}, "attention_weight": {"attention"}}
 
 
@@ -100,9 +103,9 @@ def test_contract(name: str, planner_name: str) -> None:
     loss, terms = objective.loss(model, batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
     assert {"loss", "nll", "planner_calls"} <= set(terms) and all(isinstance(v, float) for v in terms.values())
-    assert all(math.isfinite(v) for v in terms.values())
+    assert all(math.isfinite(v) for k, v in terms.items() if k not in MAY_BE_NAN)
     if name in WEIGHTED:
-        assert {"w_mean", "w_max", "w_zero_frac"} <= set(terms)
+        assert WEIGHT_TERMS <= set(terms)
     if name in ESTIMATORS:
         assert objective.estimator in ESTIMATORS[name]
     assert objective.stats["batches"] == 1 and objective.stats["planner_calls"] == terms["planner_calls"]
@@ -131,12 +134,12 @@ def test_estimators_and_notes(caplog: pytest.LogCaptureFixture) -> None:
             fd = build_objective("grad_pred", stopper)
             sens = build_objective("grad_pred", mpc)
     assert ce.estimator == "score_function" and "score-function" in ce.notes[0]
-    assert fd.estimator == "finite_difference" and len(fd.notes) == 1 and "finite-difference" in fd.notes[0]
+    assert fd.estimator == "smoothed" and len(fd.notes) == 1 and "smoothed" in fd.notes[0]
     assert sens.estimator == "sensitivity" and "sensitivity" in sens.notes[0]
     assert build_objective("control_error", mpc).estimator == "score_function"  # its choices: autograd, score
     logged = [r.getMessage() for r in caplog.records if r.name == "capo"]
     assert logged == ce.notes + fd.notes + sens.notes
-    fd.note("planner StopperPlanner is not differentiable; using the finite-difference estimator")
+    fd.note("planner StopperPlanner is not differentiable; using the smoothed estimator")
     assert len(fd.notes) == 1  # each note once
     with pytest.raises(ValueError, match="not differentiable"):
         build_objective("grad_true", stopper, method="autograd")
@@ -149,7 +152,7 @@ def test_estimator_choice_in_one_place() -> None:
 
     assert supported_estimators(make_planner("idm"))[0] == "autograd"
     assert supported_estimators(make_planner("mpc"))[0] == "sensitivity"
-    assert supported_estimators(make_planner("stopper")) == ("finite_difference", "score_function")
+    assert supported_estimators(make_planner("stopper")) == ("smoothed", "finite_difference", "score_function")
     assert choose_estimator(make_planner("stopper"), "auto", ("autograd", "score_function")) == "score_function"
     with pytest.raises(ValueError, match="unknown estimator"):
         choose_estimator(make_planner("idm"), "magic", ("autograd",))
@@ -219,6 +222,22 @@ def test_finite_differences_match_exact_gradients(planner_name: str, method: str
     w_exact = quiet_objective("grad_true", planner).loss(model, batch)[1]["w_mean"]
     w_fd = quiet_objective("grad_true", planner, method="finite_difference").loss(model, batch)[1]["w_mean"]
     assert w_exact > 0 and w_fd == pytest.approx(w_exact, rel=1e-3)
+
+
+@pytest.mark.parametrize(("planner_name", "method", "gaps"), [("idm", "autograd", (25.0, 30.0, 40.0)),
+                                                               ("mpc", "sensitivity", (12.0, 16.0, 20.0))])
+def test_smoothed_estimator_approaches_exact_gradients(planner_name: str, method: str, gaps: tuple) -> None:
+    """On a smooth case the smoothed estimate tends to the exact gradient as sigma -> 0 (d orthogonal pairs)."""
+    inp = approaching_batch(gaps).true_planner_input()
+    planner = make_planner(planner_name)
+    exact, _, _ = control_gradient(planner, inp, method)
+    errors = []
+    for sigma in (0.3, 0.03, 1e-3):
+        smooth, calls, rows = control_gradient(planner, inp, "smoothed", smooth_sigma=sigma, smooth_seed=5)
+        assert rows <= 3 + 4 * T * int(inp.mask.sum()) and calls >= 1  # the cost of central differences
+        errors.append(float((smooth - exact).abs().max()))
+    assert errors[-1] < 1e-3 * float(exact.abs().max()) + 1e-6
+    assert errors[-1] <= errors[0]
 
 
 # --- bad inputs ----------------------------------------------------------------------------------

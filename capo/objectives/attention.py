@@ -71,7 +71,9 @@ class AttentionObjective(Objective):
     def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         logq, ego, alpha = self._forward(model, batch)
         options = self.options if self.weighted else _UNIFORM
-        agents, terms = self.weighted_nll(logq, self.agent_weights(alpha, batch.mask), batch.mask, options)
+        event = self.path_events(batch) if self.weighted else None
+        agents, terms = self.weighted_nll(logq, self.agent_weights(alpha, batch.mask), batch.mask, options,
+                                          event=event)
         if not self.weighted:  # uniform weights: no weight statistics to log
             terms = {"nll": terms["nll"]}
         ego_nll = -ego.mean()

@@ -21,12 +21,31 @@ so uniform weights ``w = 1`` give the ``nll`` objective exactly. Weights are con
 whose weights are all zero gives ``0 * sum(log q)`` (finite, zero gradient,
 ``stats["zero_weight_batches"]``); a batch without a valid agent gives a zero loss
 (``stats["empty_batches"]``) without calling the planner.
+
+Weight statistics (terms of every weighted objective, per batch, of the raw weights of
+the valid agents, before floor and normalisation; :func:`weight_stats`):
+
+- ``w_zero_frac``: share of zero weights; ``w_all_zero``: 1.0 when every weight is zero
+  (the batch trains nothing), else 0.0;
+- ``w_ess``: Kish effective sample size as a fraction of the valid count,
+  ``(sum w)^2 / (n sum w^2)`` in ``[1/n, 1]`` (1: uniform, 1/n: one agent carries all the
+  weight); 0.0 when every weight is zero;
+- ``w_max_over_mean``: ``max w / mean w`` (1: uniform, n: one agent); NaN when all zero;
+- ``event_lift``: mean weight of the valid agents whose *true* future enters the ego's
+  path (:func:`enters_path`) over the mean weight of those that do not; NaN when either
+  group is empty or the second mean is 0. A batch ratio is noisy and often undefined, so
+  the terms also carry its pooled parts ``w_event_sum``, ``w_event_n``, ``w_other_sum``,
+  ``w_other_n`` (sums and counts of the batch): averaged over an epoch's batches (a plain
+  mean, like every logged term) they give the epoch's pooled lift
+  ``(w_event_sum / w_event_n) / (w_other_sum / w_other_n)``, the ratio of the epoch's
+  mean weights of the two groups (:func:`pooled_event_lift`).
 """
 
 from __future__ import annotations
 
 import abc
 import logging
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Any, ClassVar, Literal
 
@@ -34,9 +53,10 @@ import torch
 from torch import Tensor, nn
 
 from capo.batch import SceneBatch
-from planners.base import Planner, PlannerInput, as_planner
+from planners.base import NO_CONFLICT, Planner, PlannerInput, PluginPlanner, as_planner, conflict_gaps
 
 Normalize = Literal["none", "batch_mean", "sum_to_count"]
+DEFAULT_LATERAL_MARGIN = 0.3  # [m] conflict-band margin of the event lift for a planner without config.lateral_margin
 STAT_KEYS = ("batches", "planner_calls", "planner_rows", "zero_weight_batches", "nan_batches", "empty_batches")
 log = logging.getLogger("capo")
 
@@ -151,6 +171,61 @@ def standing_still(samples: Tensor, batch: SceneBatch) -> Tensor:
     return torch.where(bad[:, :, None, None, None], still.nan_to_num(0.0, 0.0, 0.0), samples)
 
 
+def lateral_margin_of(planner: Any) -> float:
+    """The planner's ``config.lateral_margin`` (every built-in has one, 0.3 m), else ``DEFAULT_LATERAL_MARGIN``."""
+    inner = planner.inner if isinstance(planner, PluginPlanner) else planner
+    margin = getattr(getattr(inner, "config", None), "lateral_margin", None)
+    return float(margin) if isinstance(margin, (int, float)) and math.isfinite(margin) else DEFAULT_LATERAL_MARGIN
+
+
+def enters_path(batch: SceneBatch, lateral_margin: float = DEFAULT_LATERAL_MARGIN) -> Tensor:
+    """``[B, N]`` bool: the valid agent's *true* future enters the ego's path within the horizon.
+
+    A point of ``batch.agents_future`` (steps 1..T, not the current position) lies in the
+    conflict band of :meth:`planners.base.RoadSpec.band` (``lateral_margin`` beside the
+    ego footprint) and ahead of the ego's current front bumper: the points
+    :func:`planners.base.conflict_gaps` reports as conflicts.
+    """
+    gaps = conflict_gaps(batch.true_planner_input(), lateral_margin)  # [B, N, 1, T + 1], step 0 = now
+    return (gaps[..., 1:] < NO_CONFLICT).flatten(2).any(dim=-1) & batch.mask
+
+
+def weight_stats(w: Tensor, valid: Tensor, event: Tensor | None = None) -> dict[str, float]:
+    """The weight statistics of the module docstring for raw finite weights ``w [B, N]`` (0 where not valid).
+
+    ``event [B, N]`` bool (agents entering the ego's path) adds the event-lift terms.
+    """
+    wv = w[valid].to(torch.float64)
+    n = wv.numel()
+    total, square = float(wv.sum()), float((wv * wv).sum())
+    zero = n == 0 or not bool((wv != 0).any())
+    terms = {
+        "w_zero_frac": float((wv == 0).to(torch.float64).mean()) if n else 1.0,
+        "w_all_zero": 1.0 if zero else 0.0,
+        "w_ess": 0.0 if zero or square <= 0.0 else total * total / (n * square),
+        "w_max_over_mean": math.nan if zero or total <= 0.0 else float(wv.max()) * n / total,
+    }
+    if event is not None:
+        ev = event[valid]
+        w_event, w_other = wv[ev], wv[~ev]
+        terms.update(w_event_sum=float(w_event.sum()), w_event_n=float(w_event.numel()),
+                     w_other_sum=float(w_other.sum()), w_other_n=float(w_other.numel()))
+        terms["event_lift"] = pooled_event_lift(terms)
+    return terms
+
+
+def pooled_event_lift(terms: dict[str, float]) -> float:
+    """``(w_event_sum / w_event_n) / (w_other_sum / w_other_n)`` of (averaged) terms; NaN where undefined."""
+    try:
+        event_n, other_n, other = terms["w_event_n"], terms["w_other_n"], terms["w_other_sum"]
+        event = terms["w_event_sum"]
+    except KeyError:
+        return math.nan
+    if not (event_n > 0 and other_n > 0 and other > 0):
+        return math.nan
+    return (event / event_n) / (other / other_n)
+
+
 def require_likelihood(objective: str, model: Any) -> None:
     if not getattr(model, "has_likelihood", False) or not callable(getattr(model, "log_prob", None)):
         raise TypeError(f"objective {objective!r} trains a likelihood model (has_likelihood, log_prob(batch) "
@@ -234,13 +309,18 @@ class Objective(abc.ABC):
         self.stats["planner_calls"] += int(calls)
         self.stats["planner_rows"] += int(rows)
 
+    def path_events(self, batch: SceneBatch) -> Tensor:
+        """``[B, N]`` bool: valid agents whose true future enters the ego's path (with the planner's margin)."""
+        return enters_path(batch, lateral_margin_of(self.planner))
+
     def weighted_nll(self, logq: Tensor, w: Tensor, valid: Tensor, options: WeightOptions,
-                      nan: bool = False) -> tuple[Tensor, dict[str, float]]:
+                      nan: bool = False, event: Tensor | None = None) -> tuple[Tensor, dict[str, float]]:
         """``sum w (-log q) / valid count`` with the bad-input rules of the module docstring.
 
-        ``logq, w, valid``: ``[B, N]``; ``nan`` flags non-finite inputs found upstream.
-        Terms: ``nll`` (unweighted mean), ``w_mean``, ``w_max``, ``w_zero_frac`` (raw weights
-        of valid agents, before floor and normalisation).
+        ``logq, w, valid``: ``[B, N]``; ``nan`` flags non-finite inputs found upstream;
+        ``event [B, N]`` the agents entering the ego's path (:meth:`path_events`).
+        Terms: ``nll`` (unweighted mean), ``w_mean``, ``w_max`` and the statistics of
+        :func:`weight_stats` (raw weights of valid agents, before floor and normalisation).
         """
         w = w.detach().to(logq.dtype)
         finite = torch.isfinite(w)
@@ -254,7 +334,7 @@ class Objective(abc.ABC):
             "nll": float(nll.detach().sum() / count),
             "w_mean": float(raw_valid.mean()) if raw_valid.numel() else 0.0,
             "w_max": float(raw_valid.max()) if raw_valid.numel() else 0.0,
-            "w_zero_frac": float((raw_valid == 0).to(torch.float32).mean()) if raw_valid.numel() else 1.0,
+            **weight_stats(raw, valid, event),
         }
         weights = options.apply(raw, valid & finite)  # a NaN agent stays at 0, floor or not
         positive = weights > 0

@@ -58,7 +58,7 @@ class CounterfactualObjective(Objective):
         res = counterfactual_controls(self.planner, batch, samples, o.chunk_size)
         self.count_planner(res.planner_calls, res.unique_rows)
         loss, terms = self.weighted_nll(model.log_prob(batch), res.weights(self.reduce), batch.mask, o,
-                                        nan=bool(res.nonfinite.any()))
+                                        nan=bool(res.nonfinite.any()), event=self.path_events(batch))
         terms["unique_frac"] = res.unique_rows / max(res.total_rows, 1)
         return loss, terms
 

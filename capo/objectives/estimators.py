@@ -2,6 +2,10 @@
 
 - ``"autograd"``: ``planner.differentiable``, torch autograd through ``plan``;
 - ``"sensitivity"``: ``planner.has_control_gradient``, the planner's own ``d plan / d futures``;
+- ``"smoothed"``: the gradient of the Gaussian-like smoothed ``plan`` from antithetic
+  differences of ``plan`` (any planner, a black box): the choice for a planner that is
+  neither differentiable nor has a ``control_gradient`` (a piecewise-constant one's
+  exact gradient is zero almost everywhere; see :mod:`capo.objectives.gradient`);
 - ``"finite_difference"``: central differences of ``plan`` (any planner, a black box);
 - ``"score_function"``: the likelihood-ratio estimator over ``plan``'s values (any planner).
 
@@ -21,7 +25,7 @@ from planners.base import Planner, PluginPlanner
 
 __all__ = ["ESTIMATORS", "choose_estimator", "estimator_note", "planner_label", "supported_estimators"]
 
-ESTIMATORS = ("autograd", "sensitivity", "finite_difference", "score_function")  # preference order
+ESTIMATORS = ("autograd", "sensitivity", "smoothed", "finite_difference", "score_function")  # preference order
 
 
 def planner_label(planner: Planner) -> str:
@@ -32,7 +36,7 @@ def planner_label(planner: Planner) -> str:
 def supported_estimators(planner: Planner) -> tuple[str, ...]:
     """The estimators ``planner`` supports, in preference order (black-box ones always)."""
     own = (("autograd",) if planner.differentiable else ()) + (("sensitivity",) if planner.has_control_gradient else ())
-    return own + ("finite_difference", "score_function")
+    return own + ("smoothed", "finite_difference", "score_function")
 
 
 def choose_estimator(planner: Planner, requested: str = "auto", allowed: Sequence[str] = ESTIMATORS) -> str:

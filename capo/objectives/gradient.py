@@ -12,12 +12,28 @@ Ivanovic et al. 2021) assume a differentiable planner; the estimator is picked b
 - ``"autograd"``: ``planner.differentiable`` -> ``torch.autograd.grad`` of ``plan``;
 - ``"sensitivity"``: ``planner.has_control_gradient`` -> ``planner.control_gradient(inp)``
   ``[B, N, K, T, 2]`` (e.g. the MPC's KKT sensitivity of its solution);
+- ``"smoothed"``: the gradient of the *smoothed* planner
+  :math:`\nabla_{y_n} \mathbb{E}_v[\pi(y_n + \delta v)]`, ``v`` uniform in the unit ball
+  of the agent's ``d = 2T`` coordinates, ``delta = smooth_sigma * sqrt(d)`` (each
+  coordinate then spreads by about ``smooth_sigma``, as under
+  :math:`\mathcal{N}(0, \sigma^2 I)`). Estimated with ``d`` antithetic pairs along the
+  rows ``e_m = sqrt(d) q_m`` of a Haar-random orthogonal matrix (fixed seed per batch):
+
+  .. math:: \hat g = \frac{1}{d} \sum_m \frac{\pi(y + \sigma e_m) - \pi(y - \sigma e_m)}{2 \sigma} e_m,
+
+  unbiased for that smoothed gradient (each ``q_m`` is uniform on the sphere), and exact
+  for a smooth planner as ``sigma -> 0`` (``sum_m e_m e_m^T = d I``). ``4 T`` rows per
+  agent, as central differences, through the counterfactual engine. This is the
+  estimator of a black-box planner (``stopper``): a step of centimetres never changes a
+  piecewise-constant planner's decision, a spread of ``smooth_sigma = 0.5`` m does when
+  the agent is near a threshold (the edge of the conflict band, a braking distance), so
+  the weight is the *smoothed sensitivity* of the decision, not the almost-everywhere
+  zero gradient;
 - ``"finite_difference"``: central differences with step ``fd_step`` over each valid
   agent's ``T * 2`` coordinates, every perturbed problem batched through the
   counterfactual engine (``4 T`` rows per agent, de-duplicated, chunked). A piecewise
   constant planner (``stopper``) gives zero almost everywhere and ``jump / (2 h)``
-  where a perturbation crosses a threshold; all-zero batches are counted in
-  ``stats["zero_weight_batches"]``.
+  where a perturbation crosses a threshold (requested explicitly only).
 
 ``method="auto"`` picks the first that applies, in that order, and notes it
 (``objective.notes``) when it is not autograd.
@@ -26,6 +42,7 @@ Ivanovic et al. 2021) assume a differentiable planner; the estimator is picked b
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
 
@@ -38,8 +55,8 @@ from capo.objectives.base import Objective, WeightOptions, finite_agents, per_sa
 from capo.objectives.estimators import choose_estimator, estimator_note, planner_label
 from planners.base import Planner, PlannerInput, as_planner
 
-Method = Literal["auto", "autograd", "sensitivity", "finite_difference"]
-METHODS = ("autograd", "sensitivity", "finite_difference")
+Method = Literal["auto", "autograd", "sensitivity", "smoothed", "finite_difference"]
+METHODS = ("autograd", "sensitivity", "smoothed", "finite_difference")
 
 
 @dataclass(frozen=True)
@@ -48,7 +65,9 @@ class GradientOptions(WeightOptions):
 
     method: Method = "auto"
     fd_step: float = 0.05  # [m] central-difference step on each coordinate
-    chunk_size: int = DEFAULT_CHUNK  # [scenes] per planner call (finite differences)
+    smooth_sigma: float = 0.5  # [m] per-coordinate spread of the smoothed estimator
+    smooth_seed: int = 0  # seed of the smoothed estimator's directions (one draw per batch)
+    chunk_size: int = DEFAULT_CHUNK  # [scenes] per planner call (finite differences, smoothed)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -56,6 +75,8 @@ class GradientOptions(WeightOptions):
             raise ValueError(f"method must be auto, {', '.join(METHODS)}, got {self.method!r}")
         if not self.fd_step > 0:
             raise ValueError(f"fd_step must be > 0 m, got {self.fd_step}")
+        if not self.smooth_sigma > 0:
+            raise ValueError(f"smooth_sigma must be > 0 m, got {self.smooth_sigma}")
 
 
 @dataclass(frozen=True)
@@ -70,11 +91,21 @@ class GradPredOptions(GradientOptions):
             raise ValueError(f"k must be >= 1, got {self.k}")
 
 
+def smoothing_directions(d: int, seed: int, dtype: torch.dtype = torch.float64) -> Tensor:
+    """``[d, d]`` rows ``sqrt(d) q_m`` of a Haar-random orthogonal matrix (QR of a Gaussian, signs fixed)."""
+    g = torch.Generator().manual_seed(int(seed))
+    q, r = torch.linalg.qr(torch.randn(d, d, generator=g, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))[None, :]  # Haar measure: the sign convention of R removed
+    return (q.T * math.sqrt(d)).to(dtype)
+
+
 def control_gradient(planner: Planner, inp: PlannerInput, method: str, fd_step: float = 0.05,
-                     chunk_size: int = DEFAULT_CHUNK) -> tuple[Tensor, int, int]:
+                     chunk_size: int = DEFAULT_CHUNK, smooth_sigma: float = 0.5,
+                     smooth_seed: int = 0) -> tuple[Tensor, int, int]:
     """``d u / d futures`` for K = 1 inputs: (gradient [B, N, T, 2], planner calls, scenes planned).
 
-    ``method`` is ``"autograd"``, ``"sensitivity"`` or ``"finite_difference"`` (see module docstring).
+    ``method`` is ``"autograd"``, ``"sensitivity"``, ``"smoothed"`` or ``"finite_difference"``
+    (see module docstring).
     """
     planner = as_planner(planner)
     b = inp.batch_size
@@ -86,9 +117,17 @@ def control_gradient(planner: Planner, inp: PlannerInput, method: str, fd_step: 
         return (torch.zeros_like(fut) if grad is None else grad)[:, :, 0].detach(), 1, b
     if method == "sensitivity":
         return planner.control_gradient(inp)[:, :, 0], 1, b
+    t = inp.futures.shape[3]
+    if method == "smoothed":
+        d = 2 * t
+        e = smoothing_directions(d, smooth_seed, inp.futures.dtype)  # [d, d], row m = e_m
+        shifts = smooth_sigma * e.view(d, t, 2)
+        res = swap_controls(planner, inp, inp.futures[:, :, :1] + torch.cat([shifts, -shifts]), chunk_size)
+        diff = (res.u_cf[..., :d] - res.u_cf[..., d:]) / (2.0 * smooth_sigma)  # [B, N, d]
+        grad = diff.to(e.dtype) @ e / d
+        return grad.view(*grad.shape[:2], t, 2), res.planner_calls, res.unique_rows
     if method != "finite_difference":
         raise ValueError(f"unknown gradient method {method!r}")
-    t = inp.futures.shape[3]
     unit = fd_step * torch.eye(2 * t, dtype=inp.futures.dtype).view(2 * t, t, 2)
     shifts = torch.cat([unit, -unit])  # [4T, T, 2]: +h then -h on each coordinate
     res = swap_controls(planner, inp, inp.futures[:, :, :1] + shifts, chunk_size)
@@ -121,20 +160,30 @@ class GradientObjective(Objective):
 
     def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         w = self.raw_weights(model, batch)
-        return self.weighted_nll(model.log_prob(batch), w, batch.mask, self.options)
+        return self.weighted_nll(model.log_prob(batch), w, batch.mask, self.options, event=self.path_events(batch))
 
     def gradient(self, inp: PlannerInput) -> Tensor:
-        """``d u / d futures`` ``[B, N, T, 2]`` of K = 1 problems with the objective's estimator (counted)."""
+        """``d u / d futures`` ``[B, N, T, 2]`` of K = 1 problems with the objective's estimator (counted).
+
+        The smoothed estimator draws its directions from ``smooth_seed`` and the batch count,
+        so every batch gets its own fixed draw and a run is reproducible.
+        """
         o = self.options
+
+        def run() -> tuple[Tensor, int, int]:
+            seed = o.smooth_seed * 1_000_003 + self.stats["batches"]
+            return control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size,
+                                    o.smooth_sigma, seed)
+
         try:
-            grad, calls, rows = control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size)
+            grad, calls, rows = run()
         except NotImplementedError:  # a plugin's control_gradient that turns out not to be implemented
             if self.estimator != "sensitivity":
                 raise
-            self.estimator = "finite_difference"
+            self.estimator = "smoothed"
             self.note(f"{planner_label(self.planner)}.control_gradient is not implemented; "
-                      "using the finite-difference estimator")
-            grad, calls, rows = control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size)
+                      "using the smoothed estimator")
+            grad, calls, rows = run()
         self.count_planner(calls, rows)
         return grad
 
@@ -144,7 +193,7 @@ class GradTrueObjective(GradientObjective):
 
     Example:
         >>> obj = build_objective("grad_true", IDMPlanner())  # autograd
-        >>> obj = build_objective("grad_true", StopperPlanner(), fd_step=0.05)  # finite differences (noted)
+        >>> obj = build_objective("grad_true", StopperPlanner())  # smoothed differences, 0.5 m (noted)
     """
 
     def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
