@@ -12,7 +12,13 @@ import torch
 
 from capo.batch import SceneBatch
 from capo.objectives import build_objective
-from capo.objectives.base import enters_path, lateral_margin_of, pooled_event_lift, weight_stats
+from capo.objectives.base import (
+    enters_path,
+    epoch_weight_terms,
+    lateral_margin_of,
+    pooled_event_lift,
+    weight_stats,
+)
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import make_planner
@@ -50,6 +56,11 @@ def test_pooled_event_lift_is_the_ratio_of_epoch_means() -> None:
     mean = {k: sum(b[k] for b in batches) / len(batches) for k in batches[0]}
     assert pooled_event_lift(mean) == pytest.approx((6.0 / 2.0) / (4.0 / 8.0))
     assert math.isnan(pooled_event_lift(batches[1])) and math.isnan(pooled_event_lift({}))
+    only_events = {"w_event_sum": 2.0, "w_event_n": 1.0, "w_other_sum": 0.0, "w_other_n": 5.0}
+    assert pooled_event_lift(only_events) == math.inf  # every weight on the agents entering the path
+    assert math.isnan(pooled_event_lift({**only_events, "w_event_sum": 0.0}))
+    assert epoch_weight_terms({**mean, "w_all_zero": 0.5}) == {"event_lift": pooled_event_lift(mean), "degenerate": 0.0}
+    assert epoch_weight_terms({"w_all_zero": 1.0})["degenerate"] == 1.0 and epoch_weight_terms({"nll": 1.0}) == {}
 
 
 def test_enters_path_uses_the_true_future_and_the_planner_margin() -> None:
@@ -103,3 +114,26 @@ def test_smoothed_estimator_is_reproducible_and_its_options_checked() -> None:
     torch.testing.assert_close(a, b, rtol=0, atol=0)
     with pytest.raises(ValueError, match="smooth_sigma"):
         build_objective("grad_true", stopper, smooth_sigma=0.0)
+
+
+def test_training_log_carries_the_weight_statistics_and_the_degenerate_flag() -> None:
+    """With the stopper, finite differences train nothing (degenerate); the smoothed estimator does not."""
+    from capo.data import FrameDataset
+    from capo.train import TrainConfig, train
+
+    scenes = [edge_scene() for _ in range(8)]
+    cat = lambda name: torch.cat([getattr(s, name) for s in scenes])  # noqa: E731
+    data = FrameDataset(ego=cat("ego"), ego_past=cat("ego_past"), ego_future=cat("ego_future"),
+                        agents_past=cat("agents_past"), agents_future=cat("agents_future"), mask=cat("mask"),
+                        episode=torch.arange(8), road=ROAD)
+    cfg = TrainConfig(steps=2, batch_size=3, holdout=0.25, select_on="last", seed=0)
+    rows = {}
+    for method in ("finite_difference", "auto"):
+        objective = build_objective("grad_true", make_planner("stopper"), method=method)
+        row = train(objective, R2P2Predictor(SCENARIO, seed=0, hidden=8), data, cfg).log[-1]
+        logged = {"w_ess", "w_all_zero", "w_zero_frac", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n"}
+        assert logged <= set(row)
+        rows[method] = {**row, **epoch_weight_terms(row)}
+    assert rows["finite_difference"]["degenerate"] == 1.0 and rows["finite_difference"]["w_ess"] == 0.0
+    assert rows["auto"]["degenerate"] == 0.0 and rows["auto"]["w_ess"] > 0.0
+    assert math.isnan(rows["auto"]["event_lift"])  # no agent of these scenes enters the path

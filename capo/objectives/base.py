@@ -33,7 +33,7 @@ the valid agents, before floor and normalisation; :func:`weight_stats`):
 - ``w_max_over_mean``: ``max w / mean w`` (1: uniform, n: one agent); NaN when all zero;
 - ``event_lift``: mean weight of the valid agents whose *true* future enters the ego's
   path (:func:`enters_path`) over the mean weight of those that do not; NaN when either
-  group is empty or the second mean is 0. A batch ratio is noisy and often undefined, so
+  group is empty or both means are 0, inf when only the second is 0. A batch ratio is noisy and often undefined, so
   the terms also carry its pooled parts ``w_event_sum``, ``w_event_n``, ``w_other_sum``,
   ``w_other_n`` (sums and counts of the batch): averaged over an epoch's batches (a plain
   mean, like every logged term) they give the epoch's pooled lift
@@ -215,15 +215,34 @@ def weight_stats(w: Tensor, valid: Tensor, event: Tensor | None = None) -> dict[
 
 
 def pooled_event_lift(terms: dict[str, float]) -> float:
-    """``(w_event_sum / w_event_n) / (w_other_sum / w_other_n)`` of (averaged) terms; NaN where undefined."""
+    """``(w_event_sum / w_event_n) / (w_other_sum / w_other_n)`` of (averaged) terms.
+
+    NaN when a group is empty or both groups' weights are all zero (or the terms are
+    missing); inf when only the agents that do not enter the path have zero weight.
+    """
     try:
         event_n, other_n, other = terms["w_event_n"], terms["w_other_n"], terms["w_other_sum"]
         event = terms["w_event_sum"]
     except KeyError:
         return math.nan
-    if not (event_n > 0 and other_n > 0 and other > 0):
+    if not (event_n > 0 and other_n > 0) or (event <= 0 and other <= 0):
         return math.nan
-    return (event / event_n) / (other / other_n)
+    return math.inf if other <= 0 else (event / event_n) / (other / other_n)
+
+
+def epoch_weight_terms(means: dict[str, float]) -> dict[str, float]:
+    """Terms an epoch's log row derives from the batch means of the weight terms (empty for an unweighted objective).
+
+    ``event_lift``: :func:`pooled_event_lift` of the means; ``degenerate``: 1.0 when every
+    batch of the epoch had all-zero weights (``w_all_zero`` averaged to 1: the objective
+    trained nothing, the row shows the untrained model), else 0.0.
+    """
+    out: dict[str, float] = {}
+    if "w_event_n" in means:
+        out["event_lift"] = pooled_event_lift(means)
+    if "w_all_zero" in means:
+        out["degenerate"] = 1.0 if means["w_all_zero"] >= 1.0 else 0.0
+    return out
 
 
 def require_likelihood(objective: str, model: Any) -> None:
