@@ -54,8 +54,12 @@ class FrameDataset:
     agents_past: Tensor  # [F, N, P, 2]
     agents_future: Tensor  # [F, N, T, 2]
     mask: Tensor  # [F, N] bool
-    episode: Tensor  # [F] int64 seed of the episode each frame comes from
     road: RoadSpec
+    episode: Tensor | None = None  # [F] int64 seed of each frame's episode; None: every frame its own episode
+
+    def __post_init__(self) -> None:
+        if self.episode is None:
+            self.episode = torch.arange(self.ego.shape[0], dtype=torch.int64)
 
     def __len__(self) -> int:
         return self.ego.shape[0]

@@ -46,3 +46,27 @@ def test_prediction_noise_depends_only_on_episode_step_and_agent():
                                       agents_past=torch.zeros(1, 2, 2, 2), mask=torch.ones(1, 2, dtype=torch.bool),
                                       road=RoadSpec()), k=2, horizon=3)
     assert free.shape == (1, 2, 2, 3, 2)  # without a noise seed: torch's RNG
+
+
+def test_identical_checkpoints_in_two_cells_give_identical_rows(tmp_path):
+    """Common random numbers for prediction: the same model evaluated twice, after different amounts of
+    global-RNG use, drives every test episode identically."""
+    from dataclasses import replace
+
+    from capo.evaluate import run_episodes
+    from capo.predictors.checkpoint import load_predictor, save_predictor
+    from capo.predictors.r2p2 import R2P2Predictor
+    from capo.registry import make_planner
+    from capo.scenarios import scenario_config
+
+    cfg = replace(scenario_config("jaywalk", "test"), max_time=6.0)  # [s] short episodes keep the test quick
+    model = R2P2Predictor(scenario_config("jaywalk", "train"), seed=4, hidden=16)
+    path = save_predictor(model, tmp_path / "m.safetensors")
+    rows = []
+    for burn in (0, 37):
+        torch.manual_seed(burn)
+        torch.randn(burn * 100)  # a different global RNG state, as after a different training run
+        model = load_predictor(path)
+        rows.append(run_episodes(cfg, make_planner("idm"), model, episode_seeds(0, 3), 1))
+    strip = [[{k: v for k, v in r.items() if not k.endswith("_ms")} for r in run] for run in rows]
+    assert strip[0] == strip[1]

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 from capo.batch import SceneBatch
-from capo.predictors.base import Predictor
+from capo.predictors.base import Predictor, sample_uniform, standard_normal
 from capo.predictors.r2p2 import N_ROAD_FEATURES, agent_frames, road_features
 from scenarios.jaywalk import JaywalkConfig
 
@@ -103,14 +103,26 @@ class MixtureDecoder(nn.Module):
         return MixtureSameFamily(Categorical(logits=self.logits(ctx).unflatten(0, lead)), comp)
 
 
-def rsample_mixture(dist: MixtureSameFamily, k: int) -> Tensor:
-    """K samples, reparameterised within the drawn component: batch [...] -> [..., K, T, 2]."""
-    idx = dist.mixture_distribution.sample((k,))  # [K, ...]
-    idx = idx.movedim(0, -1)  # [..., K]
+def rsample_mixture(dist: MixtureSameFamily, k: int, batch: SceneBatch | None = None) -> Tensor:
+    """K samples, reparameterised within the drawn component: batch [...] -> [..., K, T, 2].
+
+    With a closed-loop ``batch`` (``noise_seed`` set) and an agent distribution of batch
+    shape [B, N], the component (inverse CDF of a uniform) and the Gaussian noise are common
+    random numbers keyed by (episode, step, agent slot); otherwise torch's RNG.
+    """
+    keyed = batch is not None and batch.noise_seed is not None and dist.batch_shape == batch.mask.shape
+    if keyed:
+        cdf = dist.mixture_distribution.probs.cumsum(-1)  # [B, N, M]
+        u = sample_uniform(batch, k).to(cdf.dtype)  # [B, N, K]
+        idx = (u[..., None] > cdf[..., None, :]).sum(-1).clamp(max=cdf.shape[-1] - 1)
+    else:
+        idx = dist.mixture_distribution.sample((k,)).movedim(0, -1)  # [..., K]
     normal = dist.component_distribution.base_dist
     gather = idx[..., None, None].expand(*idx.shape, *normal.loc.shape[-2:])
     loc = normal.loc.gather(-3, gather)
     scale = normal.scale.gather(-3, gather)
+    if keyed:
+        return loc + scale * standard_normal(batch, k, loc.shape[-2], loc.dtype)
     return loc + scale * torch.randn_like(loc)
 
 
@@ -224,7 +236,7 @@ class AttentionPredictor(Predictor):
     def sample(self, batch: SceneBatch, k: int) -> Tensor:
         """-> [B, N, K, T, 2] absolute futures; reparameterised within the drawn mode."""
         out = self(batch)
-        return rsample_mixture(out.agent_dist, k) + out.agent_origin[:, :, None, None]
+        return rsample_mixture(out.agent_dist, k, batch) + out.agent_origin[:, :, None, None]
 
     def sample_ego(self, batch: SceneBatch, k: int) -> Tensor:
         """-> [B, K, T, 2] absolute ego futures."""

@@ -62,6 +62,17 @@ def standard_normal(batch: SceneBatch, k: int, horizon: int, dtype: torch.dtype 
     return z.to(dtype)
 
 
+def sample_uniform(batch: SceneBatch, k: int) -> Tensor:
+    """Uniforms ``[B, N, K]`` in (0, 1) (e.g. a mixture component per sample), keyed like :func:`standard_normal`."""
+    b, n = batch.mask.shape
+    if batch.noise_seed is None:
+        return torch.rand(b, n, k).clamp_min(1e-7)
+    from scenarios.noise import CounterNoise
+
+    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
+    return noise.uniform(_PREDICTION_STREAM + 2, (n, k))
+
+
 def check_futures(futures: Tensor, batch: SceneBatch) -> tuple[Tensor, Tensor]:
     """Replace NaN/inf futures by the agent standing still.
 

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from capo.batch import SceneBatch
-from capo.predictors.base import Predictor
+from capo.predictors.base import Predictor, standard_normal
 from scenarios.jaywalk import JaywalkConfig, RoadGeometry
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -275,8 +275,9 @@ class R2P2Predictor(Predictor):
 
         ``logq`` is evaluated along the sampling path, so it carries pathwise gradients
         through the samples as well; it is 0 for masked agents, whose samples stay at
-        their (arbitrary) current position. Uses the global RNG: one standard-normal
-        [V * K, T, 2] draw for the V valid agents.
+        their (arbitrary) current position. Noise: torch's RNG (one standard-normal
+        [V * K, T, 2] draw for the V valid agents), or in closed loop (``batch.noise_seed``)
+        :func:`~capo.predictors.base.standard_normal`, so cells share it episode by episode.
         """
         b, n = batch.mask.shape
         index, h0, prev, origin = self._encode(batch)
@@ -285,7 +286,10 @@ class R2P2Predictor(Predictor):
         prev2 = prev.repeat_interleave(k, 0)  # S_{t-2}, relative
         prev1 = torch.zeros_like(prev2)  # S_{t-1}
         origin_k = origin.repeat_interleave(k, 0)
-        z = torch.randn(h.shape[0], self.horizon, 2, dtype=dtype)
+        if batch.noise_seed is None:  # training: torch's RNG, valid agents only
+            z = torch.randn(h.shape[0], self.horizon, 2, dtype=dtype)
+        else:  # closed loop: common random numbers keyed by (episode, step, agent slot)
+            z = standard_normal(batch, k, self.horizon, dtype).flatten(0, 1)[index].flatten(0, 1)
         gru = self.decoder  # stepped with its own weights, one cell call per step
         weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
         steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
