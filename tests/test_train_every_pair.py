@@ -26,7 +26,7 @@ def datasets():
     def get(planner_name: str):
         if planner_name not in cache:
             cache[planner_name] = collect(TRAIN_CFG, make_planner(planner_name),
-                                          CollectConfig(episodes=2, oracle_k=2, frame_stride=10, batch_episodes=2))
+                                          CollectConfig(episodes=3, oracle_k=2, frame_stride=10, batch_episodes=3))
         return cache[planner_name]
     return get
 
@@ -38,7 +38,7 @@ def test_train_then_closed_loop(objective_name, planner_name, datasets, tmp_path
     objective = build_objective(objective_name, planner)
     model = PREDICTORS.create(objective.predictor, scenario=TRAIN_CFG, seed=0, hidden=8)
     result = train(objective, model, datasets(planner_name),
-                   TrainConfig(epochs=1, batch_size=16, k=2, max_frames=24, patience=1, seed=0))
+                   TrainConfig(epochs=1, batch_size=16, k=2, max_frames=36, patience=1, seed=0))
     assert result.log and all(math.isfinite(v) for v in (result.log[-1]["loss"],))
     path = tmp_path / "model.safetensors"
     save_predictor(result.model, path)
