@@ -165,10 +165,14 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     """Advance every pedestrian by ``geo.dt``. Pure: returns a new state.
 
     obstacles: optional ``[E, 4]`` rectangles (x_lo, x_hi, y_lo, y_hi) in metres that a
-    pedestrian will not step into: it waits instead. The simulation passes the ego's
-    footprint so that pedestrians do not walk into the side of the car; pedestrians
-    still never anticipate the car's *motion* (the paper's assumption), so the oracle
-    passes none.
+    pedestrian will not step into, or ``[E, 5]`` with the x of the rectangle's front face
+    (the ego's front bumper) as fifth column. A blocked pedestrian waits, except one at or
+    beyond that front face: it walks round the front of the car (along +x at its crossing
+    speed) until its path is clear. The simulation passes the ego's footprint so that
+    pedestrians do not walk into the side of the car; pedestrians still never anticipate
+    the car's *motion* (the paper's assumption), so the oracle passes none. (Waiting in
+    front of the bumper deadlocked: the ego waits for the crossing the oracle predicts
+    there, the pedestrian waits for the ego.)
     """
     dt = geo.dt
     m = state.pos.shape[1]
@@ -219,8 +223,15 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
         o = obstacles[:, None, :]
         inside = ((pos[..., 0] > o[..., 0]) & (pos[..., 0] < o[..., 1])
                   & (pos[..., 1] > o[..., 2]) & (pos[..., 1] < o[..., 3]))
-        vel = torch.where(inside[..., None], torch.zeros_like(vel), vel)
-        pos = torch.where(inside[..., None], state.pos, pos)
+        blocked_vel = torch.zeros_like(vel)
+        blocked_pos = state.pos
+        if obstacles.shape[-1] > 4:
+            in_front = inside & (state.pos[..., 0] >= o[..., 4])
+            step_round = torch.stack([torch.full_like(pos[..., 0], cfg.cross_speed), torch.zeros_like(pos[..., 0])], -1)
+            blocked_vel = torch.where(in_front[..., None], step_round, blocked_vel)
+            blocked_pos = torch.where(in_front[..., None], state.pos + step_round * dt, blocked_pos)
+        vel = torch.where(inside[..., None], blocked_vel, vel)
+        pos = torch.where(inside[..., None], blocked_pos, pos)
     y_clamped = torch.minimum(torch.maximum(pos[..., 1], lo), hi)
     pos = torch.stack([pos[..., 0], torch.where(keep_walking, y_clamped, pos[..., 1])], dim=-1)
 

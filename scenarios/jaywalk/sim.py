@@ -127,7 +127,8 @@ class JaywalkSim:
     def step_world(self) -> None:
         """Advance the pedestrians only (also used after the ego is done, to realise futures)."""
         self.noise.step = self.t
-        footprints = self.ego_footprints(self.cfg.pedestrian_clearance)
+        # The fifth column, the front bumper, lets a pedestrian blocked in front of the ego walk round it.
+        footprints = torch.cat([self.ego_footprints(self.cfg.pedestrian_clearance), self.x[:, None]], dim=-1)
         self.peds = step(self.peds, self.geo, self.cfg.pedestrians, self.noise, obstacles=footprints)
         self.ped_history.append(self.peds.pos)
         self.t += 1
