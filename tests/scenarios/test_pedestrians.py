@@ -61,8 +61,10 @@ def test_walkers_stay_on_sidewalks_and_crossers_go_straight_at_2mps():
             saw_crossing = True
             v = s.vel[crossing]
             moving = v.norm(dim=-1) > 0  # a crosser may wait beside the ego
-            torch.testing.assert_close(v[moving][:, 0], torch.zeros_like(v[moving][:, 0]))
-            torch.testing.assert_close(v[moving][:, 1].abs(), torch.full_like(v[moving][:, 1], peds.cross_speed))
+            # Straight across (vx = 0), or, blocked in front of the ego's bumper, round its front (vy = 0).
+            v = v[moving]
+            assert ((v[:, 0] == 0) | (v[:, 1] == 0)).all()
+            torch.testing.assert_close(v.norm(dim=-1), torch.full_like(v[:, 0], peds.cross_speed))
     assert saw_crossing
 
 
@@ -105,3 +107,19 @@ def test_state_select_and_repeat():
     assert isinstance(s.select(torch.tensor([2])), PedestrianState)
     assert s.repeat(4).pos.shape == (12, CFG.pedestrians.n_pedestrians, 2)
     torch.testing.assert_close(s.repeat(4).pos[4:8], s.pos[1:2].expand(4, -1, -1))
+
+
+def test_crosser_blocked_in_front_of_the_bumper_walks_round_it():
+    """Regression: a crosser stopped just ahead of a standing ego used to wait for it forever (deadlock)."""
+    sim = JaywalkSim(CFG, [3])
+    sim.x[:] = 80.0
+    sim.v[:] = 0.0
+    s = sim.peds
+    s.pos[0, 0] = torch.tensor([80.33, -0.10])  # at the curb, 0.33 m ahead of the front bumper
+    s.mode[0, 0], s.side[0, 0] = CROSS_MODE, 1  # crossing to the left sidewalk
+    s.pos[0, 1:, 0] = -1.0e3  # everybody else far away
+    for _ in range(35):  # 3.5 s: round the bumper (~0.3 s), then across, not yet arrived
+        run(sim, 1)
+    assert float(sim.peds.pos[0, 0, 1]) > GEO.ego_band[1] + GEO.pedestrian_radius  # it has crossed in front
+    assert float(sim.peds.pos[0, 0, 0]) >= 80.0 + CFG.pedestrian_clearance  # ... once clear of the bumper
+    assert sim.outcome[0].item() == 0  # running, no collision
