@@ -52,7 +52,11 @@ DEFAULT_TYPES = (
 
 @dataclass(frozen=True)
 class PedestrianConfig:
-    """Behaviour parameters. ``cross_rate`` is the one the test configuration raises."""
+    """Behaviour parameters. ``cross_rate`` is the one the test configuration raises.
+
+    Frozen by the calibration of issue 9 (results/calibration.md; unchanged there, as are
+    DEFAULT_TYPES) and pinned by tests/scenarios/test_calibration_pin.py.
+    """
 
     n_pedestrians: int = 40
     speed_mean: float = 2.0  # [m/s] preferred walking speed

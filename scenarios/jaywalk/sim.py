@@ -27,7 +27,11 @@ OUTCOME_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision",
 
 @dataclass(frozen=True)
 class JaywalkConfig:
-    """Everything that defines the scenario. ``split`` only labels the configuration."""
+    """Everything that defines the scenario. ``split`` only labels the configuration.
+
+    The defaults are frozen by the calibration of issue 9 (results/calibration.md) and pinned
+    by tests/scenarios/test_calibration_pin.py: changing one means re-running the calibration.
+    """
 
     geometry: RoadGeometry = field(default_factory=RoadGeometry)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
@@ -41,7 +45,9 @@ class JaywalkConfig:
     accel_min: float = -9.0  # [m/s^2] the vehicle's physical braking limit
     accel_max: float = 4.0  # [m/s^2] the vehicle's physical acceleration limit
     test_cross_multiplier: float = 3.0  # [-] crossing hazard at test time relative to train
-    pedestrian_clearance: float = 0.8  # [m] pedestrians do not step within this of the ego's footprint
+    # [m] pedestrians do not step within this of the ego's footprint; one blocked in front of the bumper
+    # walks round it (see pedestrians.step: waiting there deadlocked the ego until the timeout)
+    pedestrian_clearance: float = 0.8
 
     @property
     def max_steps(self) -> int:
