@@ -28,7 +28,7 @@ import torch
 from capo.evaluate import episode_seeds, run_episodes
 from capo.metrics import summarize
 from capo.registry import PREDICTORS, make_planner
-from scenarios.jaywalk import PedestrianConfig, PedestrianType, jaywalk_config
+from scenarios.jaywalk import JaywalkScenario, PedestrianConfig, PedestrianType
 
 K = {"constant_velocity": 1, "oracle": 5}
 
@@ -64,7 +64,7 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
     peds, scen, pcfg = json.loads(args.peds), json.loads(args.scenario), json.loads(args.planner_config)
-    cfg = jaywalk_config("test", pedestrians=pedestrian_config(peds), **scen)
+    cfg = JaywalkScenario().config("test", pedestrians=pedestrian_config(peds), **scen)
     seeds = episode_seeds(args.seed, args.episodes)
     label = json.dumps({"peds": peds, "scenario": scen, "planner_config": pcfg, "seed": args.seed,
                         "episodes": args.episodes})

@@ -4,12 +4,12 @@ import torch
 warnings.filterwarnings("ignore"); torch.set_num_threads(1)
 from capo.evaluate import road_spec, observation_batch, episode_seeds
 from capo.registry import PREDICTORS, make_planner
-from scenarios.jaywalk import jaywalk_config, JaywalkSim, PedestrianConfig, PedestrianType
+from scenarios.jaywalk import JaywalkScenario, JaywalkSim, PedestrianConfig, PedestrianType
 from planners.base import conflict_gaps
 planner_name, predictor, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 peds = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
 if "types" in peds: peds["types"] = tuple(PedestrianType(**t) for t in peds["types"])
-cfg = jaywalk_config("test", pedestrians=dataclasses.replace(PedestrianConfig(), **peds)); road = road_spec(cfg)
+cfg = JaywalkScenario().config("test", pedestrians=dataclasses.replace(PedestrianConfig(), **peds)); road = road_spec(cfg)
 planner = make_planner(planner_name); pred = PREDICTORS.create(predictor, scenario=cfg, seed=0)
 sim = JaywalkSim(cfg, episode_seeds(0, n)); k = 5 if predictor == "oracle" else 1
 from collections import Counter

@@ -4,12 +4,12 @@ import torch
 warnings.filterwarnings("ignore"); torch.set_num_threads(1)
 from capo.evaluate import road_spec, observation_batch, episode_seeds
 from capo.registry import PREDICTORS, make_planner
-from scenarios.jaywalk import jaywalk_config, JaywalkSim
+from scenarios.jaywalk import JaywalkScenario, JaywalkSim
 planner_name, predictor, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 peds = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
 import dataclasses
 from scenarios.jaywalk import PedestrianConfig
-cfg = jaywalk_config("test", pedestrians=dataclasses.replace(PedestrianConfig(), **peds)); road = road_spec(cfg)
+cfg = JaywalkScenario().config("test", pedestrians=dataclasses.replace(PedestrianConfig(), **peds)); road = road_spec(cfg)
 planner = make_planner(planner_name); pred = PREDICTORS.create(predictor, scenario=cfg, seed=0)
 seeds = episode_seeds(0, n)
 sim = JaywalkSim(cfg, seeds)

@@ -3,11 +3,11 @@ import torch
 warnings.filterwarnings("ignore"); torch.set_num_threads(1)
 from capo.evaluate import road_spec, observation_batch
 from capo.registry import PREDICTORS, make_planner
-from scenarios.jaywalk import jaywalk_config, JaywalkSim
+from scenarios.jaywalk import JaywalkScenario, JaywalkSim
 from planners.base import conflict_gaps
 planner_name, s = sys.argv[1], int(sys.argv[2])
 every = int(sys.argv[3]) if len(sys.argv) > 3 else 10
-cfg = jaywalk_config("test"); road = road_spec(cfg)
+cfg = JaywalkScenario().config("test"); road = road_spec(cfg)
 planner = make_planner(planner_name); pred = PREDICTORS.create("oracle", scenario=cfg, seed=0)
 sim = JaywalkSim(cfg, [s])
 while sim.active.any():

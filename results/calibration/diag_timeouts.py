@@ -5,13 +5,13 @@ warnings.filterwarnings("ignore")
 torch.set_num_threads(1)
 from capo.evaluate import episode_seeds, run_episodes, road_spec, observation_batch
 from capo.registry import PREDICTORS, make_planner
-from scenarios.jaywalk import jaywalk_config, JaywalkSim
+from scenarios.jaywalk import JaywalkScenario, JaywalkSim
 from planners.base import conflict_gaps
 
 planner_name = sys.argv[1]
 n = int(sys.argv[2])
 seeds_given = json.loads(sys.argv[3]) if len(sys.argv) > 3 else None
-cfg = jaywalk_config("test")
+cfg = JaywalkScenario().config("test")
 if seeds_given is None:
     rows = run_episodes(cfg, make_planner(planner_name), PREDICTORS.create("oracle", scenario=cfg, seed=0), episode_seeds(0, n), 5)
     to = [r["episode_seed"] for r in rows if r["outcome"] == "timeout"]
