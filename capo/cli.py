@@ -141,6 +141,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 TRAIN_COLUMNS = (("epoch", "epoch", "{:>5d}"), ("loss", "loss", "{:>10.4g}"), ("nll", "nll", "{:>9.4g}"),
                  ("heldout_loss", "heldout", "{:>9.4g}"), ("heldout_nll", "heldout_nll", "{:>11.4g}"),
                  ("w_mean", "w_mean", "{:>8.3g}"), ("w_zero_frac", "w_zero", "{:>7.2f}"),
+                 ("w_ess", "w_ess", "{:>6.2f}"), ("event_lift", "event_lift", "{:>10.3g}"),
+                 ("degenerate", "degen", "{:>5d}"),
                  ("steps", "steps", "{:>6d}"), ("skipped_steps", "skipped", "{:>7d}"),
                  ("planner_calls", "planner_calls", "{:>13d}"), ("wall_time", "wall_s", "{:>7.1f}"))
 

@@ -41,7 +41,7 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.data import FrameDataset
-from capo.objectives.base import Objective
+from capo.objectives.base import Objective, epoch_weight_terms
 
 _HELDOUT_SEED_OFFSET = 7919  # the held-out RNG stream differs from the training one
 _AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "ego_nll", "unique_frac",
@@ -213,7 +213,8 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
             held_start = time.perf_counter()
             held_scores = evaluate(objective, model, held, cfg.batch_size, held_seed)
             model.train()
-            row: dict[str, Any] = {"epoch": len(log) + 1, "step": attempted, **window.means(),
+            means = window.means()
+            row: dict[str, Any] = {"epoch": len(log) + 1, "step": attempted, **means, **epoch_weight_terms(means),
                                    "heldout_loss": held_scores["metric"], "heldout_nll": held_scores["nll"],
                                    "planner_calls": window.planner_calls(),
                                    "heldout_planner_calls": int(held_scores["planner_calls"]),
