@@ -28,7 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from capo.metrics import METRICS, Metric
-from capo.report import Report, objective_info
+from capo.report import DEGENERATE_MARK, Report, objective_info
 
 _Z95 = 1.959963984540054
 
@@ -146,16 +146,20 @@ def _ade_control_plot(report: Report, path: Path) -> None:
                 continue  # e.g. a predictor without ADE
             xe, ye = (_Z95 * float(s[m.name + "_se"]) for m in (x_metric, y_metric))
             info = row.info
+            color = "tab:green" if info.group == "ours" else ("0.4" if not info.ranked else "tab:blue")
             ax.errorbar(x, y, xerr=xe if math.isfinite(xe) else None, yerr=ye if math.isfinite(ye) else None,
-                        fmt="s" if not info.ranked else "o", capsize=2,
-                        color="tab:green" if info.group == "ours" else ("0.4" if not info.ranked else "tab:blue"))
-            ax.annotate(info.label, (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7)
+                        fmt="s" if not info.ranked else "o", capsize=2, color="0.6" if row.degenerate else color,
+                        mfc="none" if row.degenerate else None)
+            label = f"{info.label} {DEGENERATE_MARK}" if row.degenerate else info.label
+            ax.annotate(label, (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_title(f"{planner}")
         ax.set_xlabel(f"{x_metric.label} |π(y) − π(ŷ)| ({x_metric.unit})")
         ax.set_ylabel(y_metric.label)
         ax.grid(alpha=0.3)
+    degenerate = any(r.degenerate for rs in report.rows.values() for r in rs)
     fig.suptitle("ADE against control error (mean ± 95% normal interval clustered by episode; "
-                 "green: ours, grey: reference)")
+                 "green: ours, grey: reference" + (f"; hollow {DEGENERATE_MARK}: degenerate, all weights zero)"
+                                                   if degenerate else ")"))
     fig.savefig(path, dpi=120)
 
 

@@ -19,6 +19,14 @@ the report states the protocol: training budget, batch size, learning rate, star
 and K at test. The columns, their order, units, precision and ranking direction come
 from :data:`capo.metrics.METRICS`.
 
+With the cells' training logs (``train_logs=``, or read from a store) each planner table
+also shows the weighted objectives' weight statistics (:data:`WEIGHT_STATS`: event lift,
+effective sample size, share of zero weights; :func:`weight_summary`), from the last
+held-out scoring of each seed's log, averaged over seeds; they are not ranked and are not
+episode metrics. A row whose every seed had all-zero weights in every scoring trained
+nothing: it is marked :data:`DEGENERATE_MARK` ("degenerate (all weights zero)"), explained
+under the table, and left out of the ranking.
+
 Renderers: :func:`to_markdown`, :func:`to_latex`, :func:`to_csv`, :func:`to_json`,
 :func:`to_terminal` (rich), and :func:`write_tables` for all four files.
 
@@ -111,6 +119,9 @@ class RowSummary:
     test_episodes: int = 0
     kind: str = "trained"
     protocol: Mapping[str, str] = field(default_factory=dict)
+    weights: Mapping[str, float] = field(default_factory=dict)  # WEIGHT_STATS key -> mean over seeds
+    weight_seeds: int = 0  # seeds whose training log gave the weight statistics
+    degenerate: bool = False  # every scoring of every seed had all-zero weights: the objective trained nothing
 
     @property
     def info(self) -> ObjectiveInfo:
@@ -320,6 +331,12 @@ class Report:
     resamples: int = 2000
     bootstrap_seed: int = 0
     protocol: Mapping[str, tuple[str, ...]] | None = None
+    weights_note: str = ""  # how the weight columns were computed; empty: no row has weight statistics
+
+    @property
+    def has_weights(self) -> bool:
+        """Whether the planner tables show the weight columns (some row has statistics or is degenerate)."""
+        return any(r.weights or r.degenerate for rs in self.rows.values() for r in rs)
 
     def row(self, planner: str, objective: str) -> RowSummary | None:
         return next((r for r in self.rows.get(planner, ()) if r.objective == objective), None)
@@ -344,6 +361,76 @@ def paired_note(report: Report) -> str:
             f"p: {SIGN_FLIP} test of the d for collisions, success and timeouts (exact McNemar with one seed), "
             f"{PAIRED_T}-test of the d for speed. Episodes: paired test episodes; Seeds: training seeds per episode; "
             f"Unpaired: episodes of either arm dropped for want of a partner.")
+
+
+# -- weight statistics from the training logs ----------------------------------------------
+
+# Training-log terms of the weighted objectives the report shows (not episode metrics, not
+# ranked): key, label, LaTeX label, scale, digits. ``w_zero_frac`` is shown in %.
+WEIGHT_STATS: tuple[tuple[str, str, str, float, int], ...] = (
+    ("event_lift", "Event lift", "Event lift", 1.0, 2),
+    ("w_ess", "ESS", "ESS", 1.0, 2),
+    ("w_zero_frac", "Zero w. %", r"Zero w. \%", 100.0, 1),
+)
+DEGENERATE_MARK = "†"
+DEGENERATE_TEXT = "degenerate (all weights zero)"
+DEGENERATE_NOTE = (f"{DEGENERATE_MARK} {DEGENERATE_TEXT}: in every held-out scoring of every training seed all "
+                   f"weights were zero, so the objective trained nothing; the row shows the untrained (or "
+                   f"pretrained start) model, not a result, and is not ranked.")
+
+
+def weights_note(selection: Iterable[str] = ()) -> str:
+    """How the weight columns were computed; ``selection``: the cells' select_on rules."""
+    text = ("Event lift, ESS, Zero w. %: the weighted objectives' training-log terms (pooled event lift, Kish "
+            "effective sample size as a fraction of the agents, share of zero weights), from the last held-out "
+            "scoring of each training seed's log, averaged over seeds (NaN seeds left out; inf: only agents "
+            "that do not enter the ego's path had zero weight); shown, not ranked; – for objectives without "
+            "weights and baselines.")
+    other = sorted({str(r) for r in selection} - {"last"})
+    if other:
+        text += (f" The last scoring is the selected state only under select_on=last; these cells select on "
+                 f"{', '.join(other)}, so the columns describe the final training state.")
+    return text
+
+
+def _metric_rows(log: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """A training log's scoring rows (note rows ``{"note": ...}`` left out)."""
+    return [r for r in log if isinstance(r, Mapping) and "note" not in r]
+
+
+def _as_float(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def weight_summary(logs: Sequence[Sequence[Mapping[str, Any]]]) -> tuple[dict[str, float], int, bool]:
+    """(mean over seeds of the last scoring's :data:`WEIGHT_STATS`, seeds with any of them, degenerate).
+
+    ``logs``: one training log per seed of a row. A stat's mean leaves out seeds where it is
+    NaN (NaN when all are); an inf seed makes it inf. ``degenerate``: every seed's log has
+    scoring rows and every one of them has ``degenerate == 1``.
+    """
+    scored = [_metric_rows(log) for log in logs]
+    values: dict[str, list[float]] = {k: [] for k, *_ in WEIGHT_STATS}
+    seeds = 0
+    for rows in scored:
+        if not rows:
+            continue
+        last = rows[-1]
+        present = [k for k in values if k in last]
+        seeds += bool(present)
+        for k in present:
+            values[k].append(_as_float(last[k]))
+    means = {}
+    for k, vs in values.items():
+        if vs:
+            kept = [v for v in vs if not math.isnan(v)]
+            means[k] = float(np.mean(kept)) if kept else math.nan
+    degenerate = bool(scored) and all(rows and all(_as_float(r.get("degenerate")) == 1.0 for r in rows)
+                                      for rows in scored)
+    return means, seeds, degenerate
 
 
 # -- building ------------------------------------------------------------------------------
@@ -387,7 +474,7 @@ def clustered_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, float | in
 
 def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None, scenario: str | None = None,
                  reference: str = REFERENCE_OBJECTIVE, resamples: int = 2000, level: float = 0.95,
-                 seed: int = 0) -> Report:
+                 seed: int = 0, train_logs: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> Report:
     """Aggregate episode rows (a :class:`capo.store.ResultStore` or an iterable of row dicts).
 
     Each row needs ``planner, objective, seed, episode_seed, outcome`` and the metric
@@ -396,7 +483,12 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     :meth:`capo.store.ResultStore.runs` dicts (their ``config``) or the config dicts
     themselves; read from ``source`` when it is a store and ``runs`` is None. Without
     configs, ``oracle`` and ``constant_velocity`` are taken for baselines.
-    ``resamples``/``level``/``seed`` configure the cluster bootstrap.
+    ``resamples``/``level``/``seed`` configure the cluster bootstrap. ``train_logs``: cell
+    hash -> training log (:meth:`capo.store.ResultStore.train_log`), read from ``source``
+    when it is a store and ``train_logs`` is None; a cell's hash is its episode rows'
+    ``cell_hash`` or its config's :func:`capo.store.cell_hash`. Each row's weight statistics
+    and degeneracy come from its seeds' logs (:func:`weight_summary`); a degenerate row is
+    marked and not ranked.
     """
     rows = [r for r in _load_rows(source) if scenario is None or r.get("scenario") == scenario]
     configs = _load_configs(source, runs)
@@ -425,7 +517,29 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     def row_protocol(planner: str, obj: str) -> dict[str, str]:
         return {k: ", ".join(v) for k, v in protocol_of(cell_configs.get((planner, obj), ())).items()}
 
+    row_hashes: dict[tuple[str, str], set[str]] = defaultdict(set)
+    for r in rows:
+        if r.get("cell_hash"):
+            row_hashes[(key(r), str(r["objective"]))].add(str(r["cell_hash"]))
+    if any(cell_configs.values()):
+        from capo.store import cell_hash
+
+        for k, cs in cell_configs.items():
+            for c in cs:
+                if "scenario" in c and "seed" in c:
+                    row_hashes[k].add(cell_hash(c))
+    if train_logs is None and callable(getattr(source, "train_log", None)):
+        train_logs = {h: source.train_log(h) for hs in row_hashes.values() for h in sorted(hs)}
+    logs_of = train_logs or {}
+
+    def row_weights(planner: str, obj: str) -> tuple[dict[str, float], int, bool]:
+        hashes = sorted(row_hashes.get((planner, obj), ()))
+        if not any(h in logs_of for h in hashes):
+            return {}, 0, False
+        return weight_summary([logs_of.get(h, ()) for h in hashes])
+
     notes: list[str] = []
+    selection: set[str] = set()
     tables: dict[str, tuple[RowSummary, ...]] = {}
     paired: dict[str, tuple[PairedComparison, ...]] = {}
     for planner in sorted(cells):
@@ -434,8 +548,15 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
         tables[planner] = tuple(
             RowSummary(planner, obj, tuple(sorted({int(r["seed"]) for r in by_obj[obj]})),
                        clustered_summary(by_obj[obj]), len({r["episode_seed"] for r in by_obj[obj]}), kinds[obj],
-                       row_protocol(planner, obj))
+                       row_protocol(planner, obj), *row_weights(planner, obj))
             for obj in sorted(by_obj, key=_order_key))
+        for r in tables[planner]:
+            if r.degenerate:
+                notes.append(f"{planner}/{r.objective}: {DEGENERATE_TEXT} in every scoring of seeds "
+                             f"{', '.join(map(str, r.seeds))}; marked {DEGENERATE_MARK}, not ranked.")
+            if r.weights:
+                selection.update(str(c["train"]["select_on"]) for c in cell_configs.get((planner, r.objective), ())
+                                 if isinstance(c.get("train"), Mapping) and c["train"].get("select_on"))
         counts = {r.episodes for r in tables[planner] if r.info.ranked}
         if len(counts) > 1:
             notes.append(f"{planner}: rows have different episode counts {sorted(counts)}; "
@@ -444,7 +565,9 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     protocol = None if configs is None else protocol_of(configs)
     if configs is not None and not configs:
         notes.append("no run configs: the protocol is not recorded.")
-    return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol)
+    weighted = any(r.weights or r.degenerate for rs in tables.values() for r in rs)
+    return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol,
+                  weights_note(selection) if weighted else "")
 
 
 def _arm_rows(planner: str, objective: str, rows: Sequence[Mapping[str, Any]],
@@ -516,13 +639,13 @@ def _rank_value(row: RowSummary, metric: Metric) -> float:
 
 
 def column_ranks(rows: Sequence[RowSummary], metric: Metric) -> dict[str, int]:
-    """objective -> 1 (best), 2 (second) or 0; ties share a rank; reference rows are skipped.
+    """objective -> 1 (best), 2 (second) or 0; ties share a rank; reference and degenerate rows are skipped.
 
     Empty for a metric that is not ranked (:attr:`capo.metrics.Metric.ranked`).
     """
     if not metric.ranked:
         return {}
-    values = {r.objective: _rank_value(r, metric) for r in rows if r.info.ranked}
+    values = {r.objective: _rank_value(r, metric) for r in rows if r.info.ranked and not r.degenerate}
     finite = sorted({v for v in values.values() if math.isfinite(v)}, reverse=bool(metric.higher_is_better))
     place = {v: i + 1 for i, v in enumerate(finite[:2])}
     return {o: place.get(v, 0) for o, v in values.items()}
@@ -551,6 +674,7 @@ class _Table:
     title: str
     header: tuple[_Cell, ...]
     lines: tuple[tuple[_Cell, ...] | str, ...]  # a str line starts a section (its heading, maybe "")
+    footnotes: tuple[str, ...] = ()  # printed under the table
 
 
 def _value_cell(row: RowSummary, metric: Metric, rank: int) -> _Cell:
@@ -567,9 +691,32 @@ def _title_cell(metric: Metric) -> _Cell:
     return _Cell(f"{metric.label} {metric.arrow}".rstrip(), tex=latex + arrow)
 
 
-def _label_cell(objective: str) -> _Cell:
+def _label_cell(objective: str, degenerate: bool = False) -> _Cell:
+    """An objective's label; a degenerate row's with :data:`DEGENERATE_MARK` (explained under the table)."""
     info = objective_info(objective)
+    if degenerate:
+        return _Cell(f"{info.label} {DEGENERATE_MARK}", tex=info.latex + r"$^\dagger$")
     return _Cell(info.label, tex=info.latex)
+
+
+def format_weight(value: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    """A weight statistic as printed: ``inf``, ``n/a`` for NaN, ``–`` when absent."""
+    if value is None:
+        return "–"
+    v = float(value)
+    if math.isnan(v):
+        return "n/a"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{scale * v:.{digits}f}"
+
+
+def _weight_cells(row: RowSummary) -> tuple[_Cell, ...]:
+    cells = []
+    for k, _, _, scale, digits in WEIGHT_STATS:
+        text = format_weight(row.weights.get(k), scale, digits)
+        cells.append(_Cell(text, tex="--" if text == "–" else None))
+    return tuple(cells)
 
 
 def _planner_table(report: Report, planner: str) -> _Table:
@@ -581,14 +728,24 @@ def _planner_table(report: Report, planner: str) -> _Table:
         if row.info.group != group:
             group = row.info.group
             lines.append(_SECTION_TITLES[group])
-        lines.append((_label_cell(row.objective),
-                      *(_value_cell(row, m, rk[row.objective].get(m.name, 0)) for m in columns)))
+        weights = _weight_cells(row) if report.has_weights else ()
+        lines.append((_label_cell(row.objective, row.degenerate),
+                      *(_value_cell(row, m, rk[row.objective].get(m.name, 0)) for m in columns), *weights))
     header = (_Cell("Predictive Model"), *(_title_cell(m) for m in columns))
-    return _Table(f"Planner {planner}", header, tuple(lines))
+    if report.has_weights:
+        header += tuple(_Cell(label, tex=tex) for _, label, tex, _, _ in WEIGHT_STATS)
+    footnotes = (DEGENERATE_NOTE,) if any(r.degenerate for r in report.rows[planner]) else ()
+    return _Table(f"Planner {planner}", header, tuple(lines), footnotes)
 
 
 def _matrix_metrics() -> tuple[Metric, ...]:
     return tuple(m for m in METRICS if m.matrix)
+
+
+def _matrix_cell(row: RowSummary, metric: Metric) -> _Cell:
+    """A matrix value; a degenerate row's with :data:`DEGENERATE_MARK` after it."""
+    cell = _value_cell(row, metric, 0)
+    return _Cell(f"{cell.text} {DEGENERATE_MARK}", cell.se) if row.degenerate else cell
 
 
 def _matrix_tables(report: Report) -> tuple[_Table, ...]:
@@ -598,9 +755,10 @@ def _matrix_tables(report: Report) -> tuple[_Table, ...]:
         lines = []
         for obj in report.objectives:
             cells = [report.row(p, obj) for p in report.planners]
-            lines.append((_label_cell(obj), *(_Cell("–", tex="--") if r is None else _value_cell(r, metric, 0)
+            lines.append((_label_cell(obj), *(_Cell("–", tex="--") if r is None else _matrix_cell(r, metric)
                                               for r in cells)))
-        out.append(_Table(f"{metric.label} by planner and objective", header, tuple(lines)))
+        footnotes = (DEGENERATE_NOTE,) if any(r.degenerate for rs in report.rows.values() for r in rs) else ()
+        out.append(_Table(f"{metric.label} by planner and objective", header, tuple(lines), footnotes))
     return tuple(out)
 
 
@@ -629,7 +787,9 @@ def _paired_tables(report: Report) -> tuple[_Table, ...]:
     for planner in report.planners:
         lines = []
         for pc in report.paired[planner]:
-            cells = [_label_cell(pc.objective), _Cell(str(pc.episodes)), _Cell(str(pc.seeds)), _Cell(str(pc.unpaired))]
+            row = report.row(planner, pc.objective)
+            cells = [_label_cell(pc.objective, row is not None and row.degenerate), _Cell(str(pc.episodes)),
+                     _Cell(str(pc.seeds)), _Cell(str(pc.unpaired))]
             for q in quantities:
                 t = pc.tests[q.name]
                 cells += [_Cell(_diff_text(t, q)), _Cell(_p_text(t.p_value))]
@@ -673,6 +833,8 @@ def _md_table(table: _Table, heading: bool = True, align: str = "---:|") -> str:
                 out.append(f"| *{line}* |" + " |" * (width - 1))
             continue
         out.append("| " + " | ".join(_md_cell(c) for c in line) + " |")
+    if table.footnotes:
+        out += [""] + [f"*{n}*" for n in table.footnotes]
     return "\n".join(out)
 
 
@@ -684,6 +846,8 @@ def to_markdown(report: Report) -> str:
                  "pooled over training seeds)")
     parts.append(SE_NOTE)
     parts += [_md_table(t) for t in planner_tables]
+    if report.weights_note:
+        parts.append(report.weights_note)
     parts.append("## Planner × objective")
     parts += [_md_table(t) for t in matrix]
     parts.append(f"## Paired statistics against {report.reference} (clustered by test episode)")
@@ -698,7 +862,7 @@ def to_markdown(report: Report) -> str:
 
 _LATEX_SPECIALS = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
                    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-                   "Δ": r"$\Delta$", "–": "--", "×": r"$\times$", "±": r"$\pm$", "−": "-"}
+                   "Δ": r"$\Delta$", "–": "--", "×": r"$\times$", "±": r"$\pm$", "−": "-", "†": r"$\dagger$"}
 
 
 def latex_escape(text: str) -> str:
@@ -725,6 +889,7 @@ def _tex_table(table: _Table, columns: str | None = None) -> str:
             continue
         out.append(" & ".join(_tex_cell(c) for c in line) + r" \\")
     out += [r"\hline", r"\end{tabular}"]
+    out += [_tex_comment(n) for n in table.footnotes]
     return "\n".join(out)
 
 
@@ -739,7 +904,10 @@ def to_latex(report: Report) -> str:
     """
     planner_tables, matrix, paired = _all_tables(report)
     parts = [_tex_table(_protocol_table(report), "ll"), _tex_comment(SE_NOTE)]
-    parts += [_tex_table(t) for t in (*planner_tables, *matrix)]
+    parts += [_tex_table(t) for t in planner_tables]
+    if report.weights_note:
+        parts.append(_tex_comment(report.weights_note))
+    parts += [_tex_table(t) for t in matrix]
     if paired:
         parts.append(_tex_comment(paired_note(report)))
     parts += [_tex_table(t) for t in paired]
@@ -777,6 +945,7 @@ def _paired_fields(pc: PairedComparison | None) -> dict[str, Any]:
 
 
 _PROTOCOL_COLUMNS = tuple(f"protocol_{k}" for k, _ in PROTOCOL_FIELDS)
+_WEIGHT_KEYS = tuple(k for k, *_ in WEIGHT_STATS)
 
 
 def _flat_rows(report: Report) -> list[dict[str, Any]]:
@@ -786,8 +955,9 @@ def _flat_rows(report: Report) -> list[dict[str, Any]]:
         for row in report.rows[planner]:
             out.append({"planner": planner, "objective": row.objective, "label": row.info.label,
                         "group": row.info.group, "kind": row.kind, "seeds": " ".join(map(str, row.seeds)),
-                        "test_episodes": row.test_episodes,
+                        "test_episodes": row.test_episodes, "degenerate": int(row.degenerate),
                         **{k: row.summary.get(k, float("nan")) for k in METRICS.summary_keys()},
+                        **{k: row.weights.get(k, "") for k in _WEIGHT_KEYS}, "weight_seeds": row.weight_seeds or "",
                         **{f"protocol_{k}": row.protocol.get(k, "") for k, _ in PROTOCOL_FIELDS},
                         **_paired_fields(pcs.get(row.objective))})
     return out
@@ -802,11 +972,15 @@ def to_csv(report: Report) -> str:
     quantity's ``diff``, ``ci_low``, ``ci_high``, ``mean`` and ``reference_mean`` are in
     its ``unit`` (``pp``: percentage points of episodes; ``m/s`` for speed); ``b``/``c``:
     episodes where the objective's mean over seeds is above / below the reference's.
+    ``degenerate``: 1 for a row marked degenerate (all weights zero), else 0;
+    ``event_lift``, ``w_ess``, ``w_zero_frac`` (a fraction): the weight statistics
+    (:func:`weight_summary`; ``inf`` / ``nan`` as such), empty for a row without them;
+    ``weight_seeds``: the seeds they average.
     """
     buf = io.StringIO()
     rows = _flat_rows(report)
-    fields = ["planner", "objective", "label", "group", "kind", "seeds", "test_episodes", *METRICS.summary_keys(),
-              *_PROTOCOL_COLUMNS, *_paired_keys()]
+    fields = ["planner", "objective", "label", "group", "kind", "seeds", "test_episodes", "degenerate",
+              *METRICS.summary_keys(), *_WEIGHT_KEYS, "weight_seeds", *_PROTOCOL_COLUMNS, *_paired_keys()]
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
@@ -825,18 +999,29 @@ def _json_safe(x: Any) -> Any:
     return x
 
 
+def _json_weights(row: RowSummary) -> dict[str, Any] | None:
+    """A row's weight statistics for JSON: inf as the string ``"inf"``, NaN as None; None without any."""
+    if not row.weights:
+        return None
+    out: dict[str, Any] = {k: ("inf" if v > 0 else "-inf") if math.isinf(v) else v for k, v in row.weights.items()}
+    return out | {"seeds": row.weight_seeds, "source": "last held-out scoring of each seed's training log"}
+
+
 def to_json(report: Report) -> dict[str, Any]:
     """A JSON-ready dict: the protocol, per planner per objective every summary key, the matrix, paired stats.
 
     NaN becomes None. ``statistics`` says how the ``_se`` and the paired statistics were
-    computed; ``protocol`` is None without run configs.
+    computed; ``protocol`` is None without run configs. Each table row has ``degenerate``
+    (true: all weights zero in every scoring, not ranked) and ``weights`` (the
+    :data:`WEIGHT_STATS` means, ``"inf"`` for inf, or None without statistics).
     """
     tables = {}
     for planner in report.planners:
         rk = ranks(report, planner)
         tables[planner] = {r.objective: {"label": r.info.label, "group": r.info.group, "kind": r.kind,
                                          "seeds": list(r.seeds), "test_episodes": r.test_episodes, **r.summary,
-                                         "rank": rk[r.objective], "protocol": dict(r.protocol)}
+                                         "rank": rk[r.objective], "protocol": dict(r.protocol),
+                                         "degenerate": r.degenerate, "weights": _json_weights(r)}
                            for r in report.rows[planner]}
     matrix = {m.name: {obj: {p: (None if report.row(p, obj) is None else report.row(p, obj).summary.get(m.name))
                              for p in report.planners} for obj in report.objectives}
@@ -853,7 +1038,10 @@ def to_json(report: Report) -> dict[str, Any]:
     return _json_safe({"reference": report.reference, "level": report.level, "resamples": report.resamples,
                        "bootstrap_seed": report.bootstrap_seed, "statistics": statistics, "protocol": protocol,
                        "planners": list(report.planners), "objectives": list(report.objectives), "tables": tables,
-                       "matrix": matrix, "paired": paired, "notes": list(report.notes)})
+                       "matrix": matrix, "paired": paired, "notes": list(report.notes),
+                       "weights_note": report.weights_note or None,
+                       "degenerate_note": DEGENERATE_NOTE if any(r.degenerate for rs in report.rows.values()
+                                                                 for r in rs) else None})
 
 
 def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
@@ -899,7 +1087,12 @@ def to_terminal(report: Report) -> Any:
 
     planner_tables, matrix, paired = _all_tables(report)
     renderables: list[Any] = [render(_protocol_table(report))]
-    renderables += [render(t) for t in (*planner_tables, *matrix)]
+    for t in planner_tables:
+        renderables.append(render(t))
+        renderables += [Text(n, style="dim") for n in t.footnotes]
+    if report.weights_note:
+        renderables.append(Text(report.weights_note, style="dim"))
+    renderables += [render(t) for t in matrix]
     renderables.append(Text(SE_NOTE, style="dim"))
     renderables += [render(t) for t in paired]
     if paired:

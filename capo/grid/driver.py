@@ -133,18 +133,23 @@ def _report_cell(bar: Progress, result: CellResult, counted_episodes: bool) -> N
 
 
 def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
-    """Build the report of a results directory (restricted to ``hashes`` if given)."""
+    """Build the report of a results directory (restricted to ``hashes`` if given).
+
+    The done cells' training logs go with it: the report's weight statistics and
+    degenerate rows (:func:`capo.report.weight_summary`).
+    """
     from capo.report import build_report
     from capo.store import ResultStore
 
     with ResultStore(Path(out) / "results.sqlite") as store:
         rows = store.episodes()
         runs = store.runs(status="done")
-    if hashes is not None:
-        keep = set(hashes)
-        rows = [r for r in rows if r["cell_hash"] in keep]
-        runs = [r for r in runs if r["cell_hash"] in keep]
-    return build_report(rows, runs=runs)
+        if hashes is not None:
+            keep = set(hashes)
+            rows = [r for r in rows if r["cell_hash"] in keep]
+            runs = [r for r in runs if r["cell_hash"] in keep]
+        train_logs = {r["cell_hash"]: store.train_log(r["cell_hash"]) for r in runs}
+    return build_report(rows, runs=runs, train_logs=train_logs)
 
 
 __all__ = ["GridSummary", "run_grid", "report_grid"]
