@@ -4,6 +4,7 @@ and `import capo` registers every scenario's gymnasium environment."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -22,9 +23,11 @@ def _capo(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def crossing_plugin():
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(PLUGIN)]
-    subprocess.run(pip, check=True, cwd=PLUGIN)
+def crossing_plugin(tmp_path_factory):
+    source = tmp_path_factory.mktemp("plugin") / PLUGIN.name  # build there, not in the checkout
+    shutil.copytree(PLUGIN, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(source)]
+    subprocess.run(pip, check=True, cwd=source)
     try:
         yield "crossing_demo"
     finally:
