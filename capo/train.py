@@ -58,6 +58,9 @@ class TrainConfig:
     batch_size: int = 64  # [frames]
     lr: float = 1e-3  # Adam step size
     holdout: float = 0.2  # [-] fraction of *episodes* held out for scoring
+    heldout_frames: int = 0  # [frames] score on a fixed subset (seeded by ``seed``) of at most this many
+    # held-out frames; 0 = all. Scoring only feeds learning curves and weight statistics under
+    # select_on="last", so a cap saves its cost without touching what is trained or kept.
     patience: int = 3  # [scorings] without held-out improvement before stopping (best-state rules)
     k: int | None = 10  # [samples] per agent of cf_mean / cf_max / control_error (the objective's
     # ``samples_option``; grad_pred keeps its own k, its finite differences scale with it); None: keep
@@ -76,6 +79,7 @@ class TrainConfig:
                   ("eval_every", self.eval_every >= 0, ">= 0"), ("batch_size", self.batch_size >= 1, ">= 1"),
                   ("patience", self.patience >= 1, ">= 1"), ("lr", self.lr > 0, "> 0"),
                   ("holdout", 0.0 < self.holdout < 1.0, "in (0, 1)"),
+                  ("heldout_frames", self.heldout_frames >= 0, ">= 0"),
                   ("k", self.k is None or self.k >= 1, ">= 1"), ("max_frames", self.max_frames >= 0, ">= 0"),
                   ("hidden", self.hidden >= 1, ">= 1"),
                   ("select_on", self.select_on in ("auto", "objective", "nll", "last"),
@@ -174,6 +178,9 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
             perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(cfg.seed))
             data = data.subset(perm[: cfg.max_frames])
         train_set, held = data.split(cfg.holdout, cfg.seed)
+        if cfg.heldout_frames and len(held) > cfg.heldout_frames:
+            keep = torch.randperm(len(held), generator=torch.Generator().manual_seed(cfg.seed + 1))
+            held = held.subset(keep[: cfg.heldout_frames].sort().values)
         if cfg.k is not None and objective.samples_option is not None:
             objective.set_options(**{objective.samples_option: cfg.k})
         optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

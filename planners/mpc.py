@@ -30,6 +30,7 @@ class MPCStats(PlannerStats):
 
     solver_s: float = 0.0  # [s] OSQP's run time, all passes
     iterations: int = 0  # ADMM iterations, all passes
+    memo_hits: int = 0  # distinct rows answered from the memo of earlier calls (not sent to OSQP)
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,9 @@ class MPCConfig:
     polish: bool = True  # [-] OSQP solution polishing (active-set refinement)
     polish_tol: float = 1.0e-6  # [-] a polished solution counts only with residuals below this
     warm_start: bool = True  # [-] start each solve from the previous scene's solution (else from 0)
+    memo_rows: int = 100_000  # [rows] first controls of solved QP parameter rows kept across calls, so a
+    # row seen before (e.g. the control error's realised-future problem equal to the prediction's
+    # when neither has a conflict) is not solved again; 0 disables. Cleared when full.
 
 
 class _QP:
@@ -248,7 +252,8 @@ class MPCPlanner(Planner):
     tolerances ``sqrt(10)`` tighter per pass, polishing after each; the ``eps_refine`` pass is final.
     A failed solve (not ``solved``, or NaN), a non-finite ego state or ``T = 0`` returns ``a_min``,
     reported as an internal fallback (``plan_report``, ``stats().internal_fallbacks``). Identical
-    QP parameter rows in a batch are solved once. ``stats()`` is an :class:`MPCStats`.
+    QP parameter rows in a batch are solved once, and a row solved in an earlier call is answered
+    from a memo (``memo_rows``). ``stats()`` is an :class:`MPCStats`.
 
     ``control_gradient(inp)`` gives ``d a_0 / d futures`` ``[B, N, K, T, 2]`` from the KKT system of
     the solution's active set (one solve and one sparse KKT solve per scene);
@@ -266,6 +271,7 @@ class MPCPlanner(Planner):
     def __init__(self, config: MPCConfig | None = None, **overrides: Any) -> None:
         self.config = MPCConfig(**{**asdict(config or MPCConfig()), **overrides})
         self._qps: dict[tuple[int, float, float], _QP] = {}
+        self._memo: dict[tuple[tuple[int, float, float], bytes], float] = {}
 
     def spec(self) -> dict[str, Any]:
         return {"name": "mpc", "config": asdict(self.config)}
@@ -314,12 +320,34 @@ class MPCPlanner(Planner):
             params, inverse = np.unique(self.parameters(inp.index(torch.as_tensor(idx))), axis=0,
                                         return_inverse=True)
             inverse = inverse.reshape(-1)
-            q, lo, hi = qp.vectors(params)
-            solved = [self._solve(qp, q[j], lo[j], hi[j]) for j in range(len(params))]
-            out[idx] = np.array([a0 for a0, _ in solved])[inverse]
-            failed = np.array([res is None for _, res in solved])
+            a0, failed = self._first_controls(qp, params, (horizon, float(inp.road.dt), float(inp.road.speed_limit)))
+            out[idx] = a0[inverse]
             self.record_fallbacks(idx[failed[inverse]])
         return torch.as_tensor(out, dtype=inp.futures.dtype)
+
+    def _first_controls(self, qp: _QP, params: np.ndarray, key: tuple[int, float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Distinct parameter rows ``[R, H + 3]`` -> (first controls ``[R]``, failed ``[R]`` bool).
+
+        Rows answered before come from the memo (failed solves are never kept); the rest are solved.
+        """
+        limit = self.config.memo_rows
+        a0 = np.empty(len(params))
+        failed = np.zeros(len(params), dtype=bool)
+        keys = [(key, row.tobytes()) for row in params] if limit else []
+        todo = [j for j in range(len(params)) if not limit or keys[j] not in self._memo]
+        for j in set(range(len(params))) - set(todo):
+            a0[j] = self._memo[keys[j]]
+        self.record(memo_hits=len(params) - len(todo))
+        if todo:
+            q, lo, hi = qp.vectors(params[todo])
+            for i, j in enumerate(todo):
+                a0[j], res = self._solve(qp, q[i], lo[i], hi[i])
+                failed[j] = res is None
+                if limit and not failed[j]:
+                    if len(self._memo) >= limit:
+                        self._memo.clear()
+                    self._memo[keys[j]] = a0[j]
+        return a0, failed
 
     def compute_control_gradient(self, inp: PlannerInput) -> Tensor:
         """``d a_0 / d futures``: ``[B, N, K, T, 2]``, dtype of ``inp.futures`` (the adjoint of ``plan``).

@@ -40,6 +40,11 @@ class Cell:
     eval: EvalConfig
     collect: CollectConfig | None = None
     train: TrainConfig | None = None
+    objective_options_json: str = "{}"  # the objective's options as canonical JSON ({} = its defaults)
+
+    @property
+    def objective_options(self) -> dict[str, Any]:
+        return json.loads(self.objective_options_json)
 
     @property
     def planner_spec(self) -> dict[str, Any]:
@@ -52,6 +57,8 @@ class Cell:
                                "eval": asdict(self.eval)}
         if self.kind == "trained":
             out["collect"], out["train"] = asdict(self.collect), asdict(self.train)
+            if self.objective_options:  # absent when default, so older stores keep their hashes
+                out["objective_options"] = self.objective_options
         return out
 
     @cached_property
@@ -77,7 +84,8 @@ def make_cell(cfg: GridConfig, planner: str, objective: str, seed: int, spec_jso
     # Independent data per seed: the collection seed is the training seed.
     return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json or planner_spec_json(planner),
                 objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=replace(cfg.collect, seed=seed),
-                train=replace(cfg.train, seed=seed))
+                train=replace(cfg.train, seed=seed),
+                objective_options_json=json.dumps(cfg.objective_options.get(objective, {}), sort_keys=True))
 
 
 def cell_configs(cfg: GridConfig) -> list[Cell]:
@@ -221,7 +229,7 @@ def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
     if not data_path.exists():
         collect_task(cell, str(root))
     data = FrameDataset.load(data_path)
-    objective = build_objective(cell.objective, planner)
+    objective = build_objective(cell.objective, planner, **cell.objective_options)
     notes = [{"note": text} for text in objective.notes]
     if cell.train.init == "pretrained":
         from capo.predictors.checkpoint import load_predictor

@@ -63,6 +63,9 @@ class GridConfig:
     collect: CollectConfig = field(default_factory=CollectConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    # Per-objective options (``[objective_options.grad_pred]`` in TOML), passed to the objective of
+    # every trained cell with that name; part of those cells' hash. E.g. ``smooth_directions``.
+    objective_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def validate(self) -> None:
         """Every plugin name resolves; a bad one is a ``ConfigError`` listing the known names."""
@@ -76,6 +79,23 @@ class GridConfig:
                     registry.get(name)
                 except UnknownNameError as exc:
                     raise ConfigError(f"field {where!r}: {exc}") from None
+        for name, options in self.objective_options.items():
+            where = f"objective_options.{name}"
+            if name not in self.objectives:
+                raise ConfigError(f"field {where!r}: {name!r} is not one of the grid's objectives "
+                                  f"({', '.join(self.objectives)})")
+            if not isinstance(options, Mapping):
+                raise ConfigError(f"field {where!r} must be a table, got {type(options).__name__}")
+            option_type = getattr(OBJECTIVES.get(name), "Options", None)
+            known = {f.name for f in fields(option_type)} if option_type is not None else set()
+            unknown = sorted(set(options) - known)
+            if unknown:
+                raise ConfigError(f"unknown field '{where}.{unknown[0]}'; known options of {name}: "
+                                  f"{', '.join(sorted(known)) or '(none)'}")
+            try:
+                option_type(**options)
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(f"field {where!r}: {exc}") from None
         if not self.seeds:
             raise ConfigError("field 'seeds': at least one training seed is needed")
         if not self.planners:
@@ -107,6 +127,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         if value not in allowed:
             raise ConfigError(f"field {where!r} must be one of {', '.join(map(repr, allowed))}, got {value!r}")
         return value
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"field {where!r} must be a table, got {type(value).__name__}")
+        return {k: dict(v) if isinstance(v, Mapping) else v for k, v in value.items()}
     if origin is tuple:
         (inner, _ellipsis) = typing.get_args(tp)
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):

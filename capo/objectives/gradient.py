@@ -67,6 +67,8 @@ class GradientOptions(WeightOptions):
     fd_step: float = 0.05  # [m] central-difference step on each coordinate
     smooth_sigma: float = 0.5  # [m] per-coordinate spread of the smoothed estimator
     smooth_seed: int = 0  # seed of the smoothed estimator's directions (one draw per batch)
+    smooth_directions: int = 0  # [-] antithetic pairs of the smoothed estimator; 0 = all 2T (an
+    # orthogonal basis); M < 2T takes M of its directions (still unbiased, noisier, 2T/M x cheaper)
     chunk_size: int = DEFAULT_CHUNK  # [scenes] per planner call (finite differences, smoothed)
 
     def __post_init__(self) -> None:
@@ -77,6 +79,8 @@ class GradientOptions(WeightOptions):
             raise ValueError(f"fd_step must be > 0 m, got {self.fd_step}")
         if not self.smooth_sigma > 0:
             raise ValueError(f"smooth_sigma must be > 0 m, got {self.smooth_sigma}")
+        if self.smooth_directions < 0:
+            raise ValueError(f"smooth_directions must be >= 0, got {self.smooth_directions}")
 
 
 @dataclass(frozen=True)
@@ -101,11 +105,13 @@ def smoothing_directions(d: int, seed: int, dtype: torch.dtype = torch.float64) 
 
 def control_gradient(planner: Planner, inp: PlannerInput, method: str, fd_step: float = 0.05,
                      chunk_size: int = DEFAULT_CHUNK, smooth_sigma: float = 0.5,
-                     smooth_seed: int = 0) -> tuple[Tensor, int, int]:
+                     smooth_seed: int = 0, smooth_directions: int = 0) -> tuple[Tensor, int, int]:
     """``d u / d futures`` for K = 1 inputs: (gradient [B, N, T, 2], planner calls, scenes planned).
 
     ``method`` is ``"autograd"``, ``"sensitivity"``, ``"smoothed"`` or ``"finite_difference"``
-    (see module docstring).
+    (see module docstring). ``smooth_directions`` M in (0, 2T) uses M of the smoothed
+    estimator's 2T orthogonal directions, ``(1/M) sum_{m<M} D_m e_m`` (unbiased, since
+    ``E[e_m e_m^T] = I`` for each direction of a Haar-random basis).
     """
     planner = as_planner(planner)
     b = inp.batch_size
@@ -120,11 +126,12 @@ def control_gradient(planner: Planner, inp: PlannerInput, method: str, fd_step: 
     t = inp.futures.shape[3]
     if method == "smoothed":
         d = 2 * t
-        e = smoothing_directions(d, smooth_seed, inp.futures.dtype)  # [d, d], row m = e_m
-        shifts = smooth_sigma * e.view(d, t, 2)
+        m = smooth_directions if 0 < smooth_directions < d else d
+        e = smoothing_directions(d, smooth_seed, inp.futures.dtype)[:m]  # [m, d], row = e_m
+        shifts = smooth_sigma * e.view(m, t, 2)
         res = swap_controls(planner, inp, inp.futures[:, :, :1] + torch.cat([shifts, -shifts]), chunk_size)
-        diff = (res.u_cf[..., :d] - res.u_cf[..., d:]) / (2.0 * smooth_sigma)  # [B, N, d]
-        grad = diff.to(e.dtype) @ e / d
+        diff = (res.u_cf[..., :m] - res.u_cf[..., m:]) / (2.0 * smooth_sigma)  # [B, N, m]
+        grad = diff.to(e.dtype) @ e / m
         return grad.view(*grad.shape[:2], t, 2), res.planner_calls, res.unique_rows
     if method != "finite_difference":
         raise ValueError(f"unknown gradient method {method!r}")
@@ -173,7 +180,7 @@ class GradientObjective(Objective):
         def run() -> tuple[Tensor, int, int]:
             seed = o.smooth_seed * 1_000_003 + self.stats["batches"]
             return control_gradient(self.planner, inp, self.estimator, o.fd_step, o.chunk_size,
-                                    o.smooth_sigma, seed)
+                                    o.smooth_sigma, seed, o.smooth_directions)
 
         try:
             grad, calls, rows = run()

@@ -177,7 +177,9 @@ def test_shape_dtype_fallbacks_and_batching() -> None:
     plain.control_gradient(batch)
     assert torch.equal(plain.plan(batch), accel)  # plan is unchanged by gradient calls
     stats = plain.stats()
-    assert stats.solves == 3 * len(scenes) and stats.internal_fallbacks == 0 and stats.gradient_fallbacks == 0
+    # the second plan is answered from the memo; the gradient always solves (it needs the iterate)
+    assert stats.solves == 2 * len(scenes) and stats.memo_hits == len(scenes)
+    assert stats.internal_fallbacks == 0 and stats.gradient_fallbacks == 0
 
     assert planner.control_gradient(batch.index(slice(0, 0))).shape == (0, *batch.futures.shape[1:])
     bad = PlannerInput(batch.ego.clone(), batch.agents, batch.futures, batch.mask, ROAD)
