@@ -325,7 +325,8 @@ class MPCPlanner(Planner):
             self.record_fallbacks(idx[failed[inverse]])
         return torch.as_tensor(out, dtype=inp.futures.dtype)
 
-    def _first_controls(self, qp: _QP, params: np.ndarray, key: tuple[int, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    def _first_controls(self, qp: _QP, params: np.ndarray,
+                        key: tuple[int, float, float]) -> tuple[np.ndarray, np.ndarray]:
         """Distinct parameter rows ``[R, H + 3]`` -> (first controls ``[R]``, failed ``[R]`` bool).
 
         Rows answered before come from the memo (failed solves are never kept); the rest are solved.
