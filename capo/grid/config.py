@@ -81,9 +81,10 @@ class GridConfig:
                     raise ConfigError(f"field {where!r}: {exc}") from None
         for name, options in self.objective_options.items():
             where = f"objective_options.{name}"
-            if name not in self.objectives:
-                raise ConfigError(f"field {where!r}: {name!r} is not one of the grid's objectives "
-                                  f"({', '.join(self.objectives)})")
+            try:  # a registered objective the grid does not run is fine (a narrowed preset keeps its options)
+                OBJECTIVES.get(name)
+            except UnknownNameError as exc:
+                raise ConfigError(f"field {where!r}: {exc}") from None
             if not isinstance(options, Mapping):
                 raise ConfigError(f"field {where!r} must be a table, got {type(options).__name__}")
             option_type = getattr(OBJECTIVES.get(name), "Options", None)
