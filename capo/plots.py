@@ -14,7 +14,10 @@ The intervals come from the report's standard errors clustered by test episode
   ADE, control error, planner time) with 95% normal intervals (± 1.96 clustered
   standard errors), one panel per metric;
 - ``ade_vs_control_error.png``: per planner, each objective's mean ADE against its mean
-  control error with 95% normal error bars (clustered), labelled by objective.
+  control error with 95% normal error bars (clustered), labelled by objective;
+- ``collisions_vs_speed.png``: per planner, each objective's collision rate (Wilson
+  interval as above) against its mean speed (normal interval): a predictor that cuts
+  collisions by slowing the ego down moves left, one that does it at matched speed down.
 """
 
 from __future__ import annotations
@@ -133,33 +136,35 @@ def _per_objective_plot(report: Report, metrics: Sequence[Metric], path: Path, t
     fig.savefig(path, dpi=120)
 
 
-def _ade_control_plot(report: Report, path: Path) -> None:
+def _scatter_plot(report: Report, path: Path, x_metric: Metric, y_metric: Metric, title: str,
+                  x_label: str | None = None) -> None:
+    """Per planner, each row's ``y_metric`` against its ``x_metric`` with 95% error bars, labelled.
+
+    Rates (and counts, shown as a % of episodes) get Wilson intervals at the clustered effective
+    n, means ± 1.96 clustered standard errors (:func:`_point`).
+    """
     planners = report.planners
-    x_metric, y_metric = METRICS["control_error"], METRICS["ade"]
     fig = _new_figure(5.0 * len(planners), 4.5)
     axes = fig.subplots(1, len(planners), squeeze=False)[0]
     for ax, planner in zip(axes, planners):
         for row in report.rows[planner]:
-            s = row.summary
-            x, y = float(s[x_metric.name]), float(s[y_metric.name])
-            if not (math.isfinite(x) and math.isfinite(y)):
+            px, py = _point(report, planner, row.objective, x_metric), _point(report, planner, row.objective, y_metric)
+            if px is None or py is None or not (math.isfinite(px[0]) and math.isfinite(py[0])):
                 continue  # e.g. a predictor without ADE
-            xe, ye = (_Z95 * float(s[m.name + "_se"]) for m in (x_metric, y_metric))
             info = row.info
             color = "tab:green" if info.group == "ours" else ("0.4" if not info.ranked else "tab:blue")
-            ax.errorbar(x, y, xerr=xe if math.isfinite(xe) else None, yerr=ye if math.isfinite(ye) else None,
+            ax.errorbar(px[0], py[0], xerr=[[px[1]], [px[2]]], yerr=[[py[1]], [py[2]]],
                         fmt="s" if not info.ranked else "o", capsize=2, color="0.6" if row.degenerate else color,
                         mfc="none" if row.degenerate else None)
             label = f"{info.label} {DEGENERATE_MARK}" if row.degenerate else info.label
-            ax.annotate(label, (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7)
+            ax.annotate(label, (px[0], py[0]), xytext=(4, 4), textcoords="offset points", fontsize=7)
         ax.set_title(f"{planner}")
-        ax.set_xlabel(f"{x_metric.label} |π(y) − π(ŷ)| ({x_metric.unit})")
-        ax.set_ylabel(y_metric.label)
+        ax.set_xlabel(x_label or _axis_title(x_metric, x_metric.aggregate in ("rate", "count")))
+        ax.set_ylabel(_axis_title(y_metric, y_metric.aggregate in ("rate", "count")))
         ax.grid(alpha=0.3)
     degenerate = any(r.degenerate for rs in report.rows.values() for r in rs)
-    fig.suptitle("ADE against control error (mean ± 95% normal interval clustered by episode; "
-                 "green: ours, grey: reference" + (f"; hollow {DEGENERATE_MARK}: degenerate, all weights zero)"
-                                                   if degenerate else ")"))
+    fig.suptitle(title + " (95% intervals clustered by episode; green: ours, grey: reference"
+                 + (f"; hollow {DEGENERATE_MARK}: degenerate, all weights zero)" if degenerate else ")"))
     fig.savefig(path, dpi=120)
 
 
@@ -181,5 +186,12 @@ def write_plots(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
             _per_objective_plot(report, metrics, paths[-1], title)
     if "control_error" in METRICS and "ade" in METRICS:
         paths.append(out / "ade_vs_control_error.png")
-        _ade_control_plot(report, paths[-1])
+        control = METRICS["control_error"]
+        _scatter_plot(report, paths[-1], control, METRICS["ade"], "ADE against control error",
+                      x_label=f"{control.label} |π(y) − π(ŷ)| ({control.unit})")
+    if "speed" in METRICS and "collisions" in METRICS:
+        # A predictor can cut collisions by making the ego slower: the frontier shows which it is.
+        paths.append(out / "collisions_vs_speed.png")
+        _scatter_plot(report, paths[-1], METRICS["speed"], METRICS["collisions"],
+                      "Collisions against mean speed (the safety-speed frontier)")
     return paths

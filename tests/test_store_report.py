@@ -502,7 +502,8 @@ def test_plots_written(tmp_path: Path) -> None:
     lo, hi = wilson_interval(0, 20)
     assert lo == 0.0 and 0 < hi < 0.2
     paths = write_plots(build_report(_ranked_rows() + _paired_rows()), tmp_path / "plots")
-    assert [p.name for p in paths] == ["outcomes.png", "metrics.png", "ade_vs_control_error.png"]
+    assert [p.name for p in paths] == ["outcomes.png", "metrics.png", "ade_vs_control_error.png",
+                                      "collisions_vs_speed.png"]
     for p in paths:
         assert p.suffix == ".png" and p.stat().st_size > 1000
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
