@@ -27,6 +27,12 @@ episode metrics. A row whose every seed had all-zero weights in every scoring tr
 nothing: it is marked :data:`DEGENERATE_MARK` ("degenerate (all weights zero)"), explained
 under the table, and left out of the ranking.
 
+With the cells' open-loop diagnostics (``diagnostics=``, or read from a store: the grid's
+diagnose stage, :mod:`capo.diagnose`) the report adds per planner a table of the
+:data:`DIAGNOSTIC_COLUMNS` (mean ± standard error over the row's cells) and a section
+"Which open-loop metric predicts driving": the Spearman rank correlation of each metric
+with the learned cells' closed-loop collision and success rates (:func:`metric_correlations`).
+
 Renderers: :func:`to_markdown`, :func:`to_latex`, :func:`to_csv`, :func:`to_json`,
 :func:`to_terminal` (rich), and :func:`write_tables` for all four files.
 
@@ -122,6 +128,10 @@ class RowSummary:
     weights: Mapping[str, float] = field(default_factory=dict)  # WEIGHT_STATS key -> mean over seeds
     weight_seeds: int = 0  # seeds whose training log gave the weight statistics
     degenerate: bool = False  # every scoring of every seed had all-zero weights: the objective trained nothing
+    # Open-loop diagnostics (the grid's diagnose stage): DIAGNOSTIC_KEYS key -> mean over the row's
+    # diagnosed cells, key + "_se" -> standard error over them (NaN with one cell); empty without any.
+    diagnostics: Mapping[str, float] = field(default_factory=dict)
+    diagnostic_cells: int = 0  # cells (training seeds) the diagnostics average
 
     @property
     def info(self) -> ObjectiveInfo:
@@ -332,6 +342,13 @@ class Report:
     bootstrap_seed: int = 0
     protocol: Mapping[str, tuple[str, ...]] | None = None
     weights_note: str = ""  # how the weight columns were computed; empty: no row has weight statistics
+    # planner -> one rank correlation per open-loop metric against driving (empty without diagnostics)
+    correlations: Mapping[str, tuple[MetricCorrelation, ...]] = field(default_factory=dict)
+
+    @property
+    def has_diagnostics(self) -> bool:
+        """Whether some row has open-loop diagnostics (the report then shows their tables)."""
+        return any(r.diagnostics for rs in self.rows.values() for r in rs)
 
     @property
     def has_weights(self) -> bool:
@@ -433,6 +450,134 @@ def weight_summary(logs: Sequence[Sequence[Mapping[str, Any]]]) -> tuple[dict[st
     return means, seeds, degenerate
 
 
+# -- open-loop diagnostics (the grid's diagnose stage) -------------------------------------
+
+@dataclass(frozen=True)
+class DiagnosticColumn:
+    """An open-loop metric of :func:`capo.diagnose.diagnose` as the report shows it (lower is better)."""
+
+    key: str  # the diagnose() key; CSV column ``diag_<key>``
+    label: str
+    latex: str
+    unit: str  # "%" for a rate (shown x 100)
+    digits: int
+
+    @property
+    def scale(self) -> float:
+        return 100.0 if self.unit == "%" else 1.0
+
+    def format(self, value: float | None, se: bool = False) -> str:
+        if value is None or not math.isfinite(float(value)):
+            return "n/a"
+        text = f"{self.scale * float(value):.{self.digits + se}f}"
+        return text + "%" if self.unit == "%" and not se else text
+
+
+DIAGNOSTIC_COLUMNS: tuple[DiagnosticColumn, ...] = (
+    DiagnosticColumn("nll", "NLL", "NLL", "nats", 2),
+    DiagnosticColumn("ade", "ADE", "ADE", "m", 2),
+    DiagnosticColumn("fde", "FDE", "FDE", "m", 2),
+    DiagnosticColumn("min_ade", "minADE10", r"minADE$_{10}$", "m", 2),
+    DiagnosticColumn("phantom_brake_rate", "Phantom brake", "Phantom brake", "%", 1),
+    DiagnosticColumn("missed_brake_rate", "Missed brake", "Missed brake", "%", 1),
+    DiagnosticColumn("weighted_nll", "w-NLL", r"$w$-NLL", "nats", 2),
+    DiagnosticColumn("weighted_ade", "w-ADE", r"$w$-ADE", "m", 2),
+)
+DIAGNOSTIC_KEYS = tuple(c.key for c in DIAGNOSTIC_COLUMNS)
+DIAGNOSTICS_NOTE = ("Open-loop diagnostics (capo diagnose) on the planner's held-out test-configuration frames, "
+                    "recorded with the expert (the planner on the oracle) and shared by every cell of the planner: "
+                    "NLL per agent (nats; n/a without a likelihood), ADE / FDE of one sample and minADE of 10 (m), "
+                    "phantom / missed brake: share of frames where the plan from a sampled future brakes at "
+                    "least 1 m/s^2 harder / softer than the plan from the true futures, w-NLL / w-ADE: weighted "
+                    "by the oracle's counterfactual control weights. Mean over the row's cells (training seeds) "
+                    "± the standard error over them (none with one cell); all lower is better; not episode "
+                    "metrics.")
+CORRELATION_NOTE = ("Spearman rank correlation (ρ, with its p-value) between each open-loop metric and the cell's "
+                    "closed-loop collision rate and success rate, across the planner's learned cells (objectives "
+                    "× training seeds, one point per cell; cells whose metric is NaN left out). A good open-loop "
+                    "metric has ρ > 0 with collisions and ρ < 0 with success. With few cells the correlations are "
+                    "noisy: read them as a hint, not a result; – where fewer than 3 cells or a constant column "
+                    "leave ρ undefined.")
+
+
+@dataclass(frozen=True)
+class MetricCorrelation:
+    """How one open-loop metric ranks a planner's learned cells against their driving."""
+
+    metric: str  # a DIAGNOSTIC_KEYS key
+    cells: int  # cells with a finite metric (and rates)
+    collision_rho: float
+    collision_p: float
+    success_rho: float
+    success_p: float
+
+
+def rank_correlation(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, int]:
+    """(Spearman's rho, its two-sided p-value, n) over the pairs where both are finite.
+
+    NaN rho and p when fewer than 3 pairs remain or either column is constant.
+    """
+    from scipy.stats import spearmanr
+
+    a, b = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    keep = np.isfinite(a) & np.isfinite(b)
+    a, b = a[keep], b[keep]
+    n = int(keep.sum())
+    if n < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return math.nan, math.nan, n
+    result = spearmanr(a, b)
+    return float(result.statistic), float(result.pvalue), n
+
+
+def diagnostic_summary(cells: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Mean and standard error (``_se``, sample standard deviation / sqrt(n)) over cells' diagnostics.
+
+    Per key the cells with a finite value count; NaN when none (the mean) or fewer than two (the SE).
+    """
+    out: dict[str, float] = {}
+    for key in DIAGNOSTIC_KEYS:
+        v = np.array([_as_float(c.get(key)) for c in cells], dtype=float)
+        v = v[np.isfinite(v)]
+        out[key] = float(v.mean()) if len(v) else math.nan
+        out[key + "_se"] = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+    return out
+
+
+def _cell_rates(rows: Sequence[Mapping[str, Any]]) -> tuple[float, float]:
+    """(collision rate, success rate) of one cell's episode rows, as fractions."""
+    if not rows:
+        return math.nan, math.nan
+    return (sum(r.get("outcome") == "collision" for r in rows) / len(rows),
+            sum(r.get("outcome") == "success" for r in rows) / len(rows))
+
+
+def metric_correlations(cells: Sequence[tuple[Mapping[str, Any], Sequence[Mapping[str, Any]]]]
+                        ) -> tuple[MetricCorrelation, ...]:
+    """One :class:`MetricCorrelation` per :data:`DIAGNOSTIC_KEYS` key over ``(diagnostics, episode rows)``
+    of a planner's learned cells."""
+    rates = [_cell_rates(rows) for _, rows in cells]
+    collision, success = [c for c, _ in rates], [s for _, s in rates]
+    out = []
+    for key in DIAGNOSTIC_KEYS:
+        x = [_as_float(d.get(key)) for d, _ in cells]
+        rc, pc, n = rank_correlation(x, collision)
+        rs, ps, _ = rank_correlation(x, success)
+        out.append(MetricCorrelation(key, n, rc, pc, rs, ps))
+    return tuple(out)
+
+
+def _load_diagnostics(source: Any) -> dict[str, Mapping[str, Any]]:
+    """cell hash -> metrics from a store's ``diagnostics()`` (done diagnoses); {} for anything else."""
+    if not callable(getattr(source, "diagnostics", None)):
+        return {}
+    out = {}
+    for h, d in source.diagnostics().items():
+        metrics = d.get("metrics") if isinstance(d, Mapping) and "metrics" in d else d
+        if isinstance(metrics, Mapping):
+            out[h] = metrics
+    return out
+
+
 # -- building ------------------------------------------------------------------------------
 
 
@@ -474,7 +619,8 @@ def clustered_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, float | in
 
 def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None, scenario: str | None = None,
                  reference: str = REFERENCE_OBJECTIVE, resamples: int = 2000, level: float = 0.95,
-                 seed: int = 0, train_logs: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> Report:
+                 seed: int = 0, train_logs: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+                 diagnostics: Mapping[str, Mapping[str, Any]] | None = None) -> Report:
     """Aggregate episode rows (a :class:`capo.store.ResultStore` or an iterable of row dicts).
 
     Each row needs ``planner, objective, seed, episode_seed, outcome`` and the metric
@@ -488,7 +634,11 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     when it is a store and ``train_logs`` is None; a cell's hash is its episode rows'
     ``cell_hash`` or its config's :func:`capo.store.cell_hash`. Each row's weight statistics
     and degeneracy come from its seeds' logs (:func:`weight_summary`); a degenerate row is
-    marked and not ranked.
+    marked and not ranked. ``diagnostics``: cell hash -> open-loop metrics (the grid's diagnose
+    stage, :meth:`capo.store.ResultStore.diagnostics`), read from ``source`` when it is a store
+    and ``diagnostics`` is None; each row shows the mean and standard error over its cells
+    (:func:`diagnostic_summary`) and each planner the rank correlations of the metrics with its
+    learned cells' collision and success rates (:func:`metric_correlations`).
     """
     rows = [r for r in _load_rows(source) if scenario is None or r.get("scenario") == scenario]
     configs = _load_configs(source, runs)
@@ -531,6 +681,11 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     if train_logs is None and callable(getattr(source, "train_log", None)):
         train_logs = {h: source.train_log(h) for hs in row_hashes.values() for h in sorted(hs)}
     logs_of = train_logs or {}
+    diag_of = _load_diagnostics(source) if diagnostics is None else dict(diagnostics)
+
+    def row_diagnostics(planner: str, obj: str) -> tuple[dict[str, float], int]:
+        found = [diag_of[h] for h in sorted(row_hashes.get((planner, obj), ())) if h in diag_of]
+        return (diagnostic_summary(found), len(found)) if found else ({}, 0)
 
     def row_weights(planner: str, obj: str) -> tuple[dict[str, float], int, bool]:
         hashes = sorted(row_hashes.get((planner, obj), ()))
@@ -542,14 +697,26 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     selection: set[str] = set()
     tables: dict[str, tuple[RowSummary, ...]] = {}
     paired: dict[str, tuple[PairedComparison, ...]] = {}
+    correlations: dict[str, tuple[MetricCorrelation, ...]] = {}
     for planner in sorted(cells):
         by_obj = cells[planner]
         kinds = {obj: kind(planner, obj) for obj in by_obj}
         tables[planner] = tuple(
             RowSummary(planner, obj, tuple(sorted({int(r["seed"]) for r in by_obj[obj]})),
                        clustered_summary(by_obj[obj]), len({r["episode_seed"] for r in by_obj[obj]}), kinds[obj],
-                       row_protocol(planner, obj), *row_weights(planner, obj))
+                       row_protocol(planner, obj), *row_weights(planner, obj), *row_diagnostics(planner, obj))
             for obj in sorted(by_obj, key=_order_key))
+        learned = []
+        for obj in by_obj:
+            if kinds[obj] == "baseline":
+                continue
+            by_hash: dict[str, list[Mapping[str, Any]]] = defaultdict(list)
+            for r in by_obj[obj]:
+                if r.get("cell_hash"):
+                    by_hash[str(r["cell_hash"])].append(r)
+            learned += [(diag_of[h], cell_rows) for h, cell_rows in sorted(by_hash.items()) if h in diag_of]
+        if learned:
+            correlations[planner] = metric_correlations(learned)
         for r in tables[planner]:
             if r.degenerate:
                 notes.append(f"{planner}/{r.objective}: {DEGENERATE_TEXT} in every scoring of seeds "
@@ -567,7 +734,7 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
         notes.append("no run configs: the protocol is not recorded.")
     weighted = any(r.weights or r.degenerate for rs in tables.values() for r in rs)
     return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol,
-                  weights_note(selection) if weighted else "")
+                  weights_note(selection) if weighted else "", correlations)
 
 
 def _arm_rows(planner: str, objective: str, rows: Sequence[Mapping[str, Any]],
@@ -800,6 +967,76 @@ def _paired_tables(report: Report) -> tuple[_Table, ...]:
     return tuple(out)
 
 
+def diagnostic_ranks(rows: Sequence[RowSummary], column: DiagnosticColumn) -> dict[str, int]:
+    """objective -> 1 (lowest), 2 (second) or 0 for one diagnostic column, as printed (rounded);
+    reference and degenerate rows are skipped, like :func:`column_ranks`."""
+    values = {}
+    for r in rows:
+        v = r.diagnostics.get(column.key, math.nan)
+        if r.info.ranked and not r.degenerate and math.isfinite(v):
+            values[r.objective] = round(column.scale * v, column.digits)
+    place = {v: i + 1 for i, v in enumerate(sorted(set(values.values()))[:2])}
+    return {o: place.get(v, 0) for o, v in values.items()}
+
+
+def _diagnostic_cell(row: RowSummary, column: DiagnosticColumn, rank: int) -> _Cell:
+    if not row.diagnostics:
+        return _Cell("–", tex="--")
+    v, se = row.diagnostics.get(column.key, math.nan), row.diagnostics.get(column.key + "_se", math.nan)
+    text = column.format(v)
+    return _Cell(text, column.format(se, se=True) if math.isfinite(se) else "", rank,
+                 tex=text.replace("%", r"\%"))
+
+
+def _diagnostics_tables(report: Report) -> tuple[_Table, ...]:
+    """Per planner with diagnostics: one line per row, the :data:`DIAGNOSTIC_COLUMNS` ± SE over seeds."""
+    header = (_Cell("Predictive Model"),
+              *(_Cell(f"{c.label} ↓", tex=c.latex + r" $\downarrow$") for c in DIAGNOSTIC_COLUMNS), _Cell("Cells"))
+    out = []
+    for planner in report.planners:
+        rows = report.rows[planner]
+        if not any(r.diagnostics for r in rows):
+            continue
+        rk = {c.key: diagnostic_ranks(rows, c) for c in DIAGNOSTIC_COLUMNS}
+        lines: list[tuple[_Cell, ...] | str] = []
+        group = None
+        for row in rows:
+            if row.info.group != group:
+                group = row.info.group
+                lines.append(_SECTION_TITLES[group])
+            lines.append((_label_cell(row.objective, row.degenerate),
+                          *(_diagnostic_cell(row, c, rk[c.key].get(row.objective, 0)) for c in DIAGNOSTIC_COLUMNS),
+                          _Cell(str(row.diagnostic_cells) if row.diagnostics else "–")))
+        footnotes = (DEGENERATE_NOTE,) if any(r.degenerate for r in rows) else ()
+        out.append(_Table(f"Planner {planner}: open-loop diagnostics", header, tuple(lines), footnotes))
+    return tuple(out)
+
+
+def _rho_cell(x: float, digits: int = 2) -> _Cell:
+    return _Cell(f"{x:+.{digits}f}") if math.isfinite(x) else _Cell("–", tex="--")
+
+
+def _pcell(p: float) -> _Cell:
+    return _Cell(f"{p:.3g}") if math.isfinite(p) else _Cell("–", tex="--")
+
+
+def _correlation_tables(report: Report) -> tuple[_Table, ...]:
+    """Per planner: which open-loop metric predicts driving (Spearman ρ against collision / success rate)."""
+    header = (_Cell("Open-loop metric"), _Cell("Cells"), _Cell("ρ collision rate", tex=r"$\rho$ collision rate"),
+              _Cell("p"), _Cell("ρ success rate", tex=r"$\rho$ success rate"), _Cell("p"))
+    labels = {c.key: c for c in DIAGNOSTIC_COLUMNS}
+    out = []
+    for planner in report.planners:
+        corr = report.correlations.get(planner)
+        if not corr:
+            continue
+        lines = tuple((_Cell(labels[c.metric].label, tex=labels[c.metric].latex), _Cell(str(c.cells)),
+                       _rho_cell(c.collision_rho), _pcell(c.collision_p), _rho_cell(c.success_rho),
+                       _pcell(c.success_p)) for c in corr)
+        out.append(_Table(f"Planner {planner}: which open-loop metric predicts driving", header, lines))
+    return tuple(out)
+
+
 def _protocol_table(report: Report) -> _Table:
     header = (_Cell("Setting"), _Cell("Value"))
     if report.protocol is None:
@@ -848,6 +1085,14 @@ def to_markdown(report: Report) -> str:
     parts += [_md_table(t) for t in planner_tables]
     if report.weights_note:
         parts.append(report.weights_note)
+    if report.has_diagnostics:
+        parts.append("## Open-loop diagnostics (held-out test frames, mean ± standard error over training seeds)")
+        parts.append(DIAGNOSTICS_NOTE)
+        parts += [_md_table(t) for t in _diagnostics_tables(report)]
+        parts.append("## Which open-loop metric predicts driving")
+        parts.append(CORRELATION_NOTE)
+        parts += [_md_table(t) for t in _correlation_tables(report)] or [
+            "No learned cell has diagnostics, so no correlations."]
     parts.append("## Planner × objective")
     parts += [_md_table(t) for t in matrix]
     parts.append(f"## Paired statistics against {report.reference} (clustered by test episode)")
@@ -907,6 +1152,11 @@ def to_latex(report: Report) -> str:
     parts += [_tex_table(t) for t in planner_tables]
     if report.weights_note:
         parts.append(_tex_comment(report.weights_note))
+    if report.has_diagnostics:
+        parts.append(_tex_comment(DIAGNOSTICS_NOTE))
+        parts += [_tex_table(t) for t in _diagnostics_tables(report)]
+        parts.append(_tex_comment(CORRELATION_NOTE))
+        parts += [_tex_table(t) for t in _correlation_tables(report)]
     parts += [_tex_table(t) for t in matrix]
     if paired:
         parts.append(_tex_comment(paired_note(report)))
@@ -945,6 +1195,15 @@ def _paired_fields(pc: PairedComparison | None) -> dict[str, Any]:
 
 
 _PROTOCOL_COLUMNS = tuple(f"protocol_{k}" for k, _ in PROTOCOL_FIELDS)
+_DIAGNOSTIC_CSV = (*(f"diag_{k}{se}" for k in DIAGNOSTIC_KEYS for se in ("", "_se")), "diag_cells")
+
+
+def _diagnostic_fields(row: RowSummary) -> dict[str, Any]:
+    """A row's ``diag_*`` CSV columns (rates as fractions; empty strings without diagnostics)."""
+    if not row.diagnostics:
+        return {k: "" for k in _DIAGNOSTIC_CSV}
+    return {**{f"diag_{k}": row.diagnostics.get(k, math.nan) for k in DIAGNOSTIC_KEYS + tuple(
+        f"{k}_se" for k in DIAGNOSTIC_KEYS)}, "diag_cells": row.diagnostic_cells}
 _WEIGHT_KEYS = tuple(k for k, *_ in WEIGHT_STATS)
 
 
@@ -959,7 +1218,7 @@ def _flat_rows(report: Report) -> list[dict[str, Any]]:
                         **{k: row.summary.get(k, float("nan")) for k in METRICS.summary_keys()},
                         **{k: row.weights.get(k, "") for k in _WEIGHT_KEYS}, "weight_seeds": row.weight_seeds or "",
                         **{f"protocol_{k}": row.protocol.get(k, "") for k, _ in PROTOCOL_FIELDS},
-                        **_paired_fields(pcs.get(row.objective))})
+                        **_diagnostic_fields(row), **_paired_fields(pcs.get(row.objective))})
     return out
 
 
@@ -975,12 +1234,15 @@ def to_csv(report: Report) -> str:
     ``degenerate``: 1 for a row marked degenerate (all weights zero), else 0;
     ``event_lift``, ``w_ess``, ``w_zero_frac`` (a fraction): the weight statistics
     (:func:`weight_summary`; ``inf`` / ``nan`` as such), empty for a row without them;
-    ``weight_seeds``: the seeds they average.
+    ``weight_seeds``: the seeds they average. ``diag_<key>`` / ``diag_<key>_se``: the open-loop
+    diagnostics (:data:`DIAGNOSTIC_KEYS`, rates as fractions) mean and standard error over the
+    row's ``diag_cells`` diagnosed cells, empty for a row without them.
     """
     buf = io.StringIO()
     rows = _flat_rows(report)
     fields = ["planner", "objective", "label", "group", "kind", "seeds", "test_episodes", "degenerate",
-              *METRICS.summary_keys(), *_WEIGHT_KEYS, "weight_seeds", *_PROTOCOL_COLUMNS, *_paired_keys()]
+              *METRICS.summary_keys(), *_WEIGHT_KEYS, "weight_seeds", *_PROTOCOL_COLUMNS, *_DIAGNOSTIC_CSV,
+              *_paired_keys()]
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
@@ -1012,8 +1274,11 @@ def to_json(report: Report) -> dict[str, Any]:
 
     NaN becomes None. ``statistics`` says how the ``_se`` and the paired statistics were
     computed; ``protocol`` is None without run configs. Each table row has ``degenerate``
-    (true: all weights zero in every scoring, not ranked) and ``weights`` (the
-    :data:`WEIGHT_STATS` means, ``"inf"`` for inf, or None without statistics).
+    (true: all weights zero in every scoring, not ranked), ``weights`` (the
+    :data:`WEIGHT_STATS` means, ``"inf"`` for inf, or None without statistics) and
+    ``diagnostics`` (the open-loop metrics' means, ``<key>_se`` and ``cells``, rates as
+    fractions, or None); ``correlations``: planner -> metric -> Spearman rho and p against
+    the collision and success rates over the learned cells, with ``cells``.
     """
     tables = {}
     for planner in report.planners:
@@ -1021,7 +1286,9 @@ def to_json(report: Report) -> dict[str, Any]:
         tables[planner] = {r.objective: {"label": r.info.label, "group": r.info.group, "kind": r.kind,
                                          "seeds": list(r.seeds), "test_episodes": r.test_episodes, **r.summary,
                                          "rank": rk[r.objective], "protocol": dict(r.protocol),
-                                         "degenerate": r.degenerate, "weights": _json_weights(r)}
+                                         "degenerate": r.degenerate, "weights": _json_weights(r),
+                                         "diagnostics": ({**r.diagnostics, "cells": r.diagnostic_cells}
+                                                         if r.diagnostics else None)}
                            for r in report.rows[planner]}
     matrix = {m.name: {obj: {p: (None if report.row(p, obj) is None else report.row(p, obj).summary.get(m.name))
                              for p in report.planners} for obj in report.objectives}
@@ -1040,6 +1307,12 @@ def to_json(report: Report) -> dict[str, Any]:
                        "planners": list(report.planners), "objectives": list(report.objectives), "tables": tables,
                        "matrix": matrix, "paired": paired, "notes": list(report.notes),
                        "weights_note": report.weights_note or None,
+                       "diagnostics_note": DIAGNOSTICS_NOTE if report.has_diagnostics else None,
+                       "correlations": {p: {c.metric: {"cells": c.cells, "collision_rho": c.collision_rho,
+                                                       "collision_p": c.collision_p, "success_rho": c.success_rho,
+                                                       "success_p": c.success_p} for c in cs}
+                                        for p, cs in report.correlations.items()},
+                       "correlation_note": CORRELATION_NOTE if report.correlations else None,
                        "degenerate_note": DEGENERATE_NOTE if any(r.degenerate for rs in report.rows.values()
                                                                  for r in rs) else None})
 
@@ -1092,6 +1365,11 @@ def to_terminal(report: Report) -> Any:
         renderables += [Text(n, style="dim") for n in t.footnotes]
     if report.weights_note:
         renderables.append(Text(report.weights_note, style="dim"))
+    if report.has_diagnostics:
+        renderables += [render(t) for t in _diagnostics_tables(report)]
+        renderables.append(Text(DIAGNOSTICS_NOTE, style="dim"))
+        renderables += [render(t) for t in _correlation_tables(report)]
+        renderables.append(Text(CORRELATION_NOTE, style="dim"))
     renderables += [render(t) for t in matrix]
     renderables.append(Text(SE_NOTE, style="dim"))
     renderables += [render(t) for t in paired]

@@ -22,6 +22,14 @@ Schema (version :data:`SCHEMA_VERSION`)::
              prediction_fallbacks, planner_ms); PK(cell_hash, episode_seed))
     train_logs(cell_hash, idx, epoch, metrics_json; PK(cell_hash, idx))
     artifacts(cell_hash, kind, path, sha256; PK(cell_hash, kind))
+    diagnostics(cell_hash PK, status in {done, failed}, settings_json, metrics_json,
+                error, wall_s, finished_at)
+
+``diagnostics`` holds the grid's diagnose stage (:mod:`capo.diagnose`): one row per done
+cell, the open-loop metrics as JSON (NaN as null) and the settings they were computed
+with (frames, seed). A store written before the table existed gets it, empty, on open
+(``CREATE TABLE IF NOT EXISTS``; the schema version is unchanged). A cell that runs again
+loses its diagnosis with its other rows.
 
 Timestamps are ISO-8601 UTC strings. NaN floats are stored as NULL and read back as
 ``float("nan")``. A metric column the file lacks (a store written before the metric
@@ -106,6 +114,15 @@ CREATE TABLE IF NOT EXISTS artifacts (
     path TEXT NOT NULL,
     sha256 TEXT NOT NULL,
     PRIMARY KEY (cell_hash, kind)
+);
+CREATE TABLE IF NOT EXISTS diagnostics (
+    cell_hash TEXT PRIMARY KEY REFERENCES runs(cell_hash),
+    status TEXT NOT NULL CHECK (status IN ('done', 'failed')),
+    settings_json TEXT NOT NULL,
+    metrics_json TEXT,
+    error TEXT,
+    wall_s REAL,
+    finished_at TEXT
 );
 CREATE INDEX IF NOT EXISTS runs_by_cell ON runs (planner, objective, seed);
 """
@@ -270,7 +287,7 @@ class ResultStore:
         return cell_hash(config), fields
 
     def _clear_cell(self, c: sqlite3.Connection, h: str) -> None:
-        for table in ("episodes", "train_logs", "artifacts"):
+        for table in ("episodes", "train_logs", "artifacts", "diagnostics"):
             c.execute(f"DELETE FROM {table} WHERE cell_hash = ?", (h,))
 
     def _upsert_run(self, c: sqlite3.Connection, config: Mapping[str, Any], new_attempt: bool,
@@ -392,3 +409,51 @@ class ResultStore:
         """The cell's artifacts: kind -> {"path", "sha256"}."""
         rows = self._conn.execute("SELECT kind, path, sha256 FROM artifacts WHERE cell_hash = ?", (h,))
         return {r["kind"]: {"path": r["path"], "sha256": r["sha256"]} for r in rows}
+
+    # -- diagnostics (the grid's diagnose stage) ------------------------------------------------
+
+    def _write_diagnosis(self, h: str, status: str, settings: Mapping[str, Any], metrics: Mapping[str, Any] | None,
+                         error: str | None, wall_s: float | None) -> None:
+        if self.status(h) != "done":
+            raise KeyError(f"cell {h} is not done: only a done cell has a diagnosis")
+        blob = None if metrics is None else json.dumps(
+            {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items()},
+            sort_keys=True, allow_nan=False)
+        with self._transaction() as c:
+            c.execute("INSERT OR REPLACE INTO diagnostics (cell_hash, status, settings_json, metrics_json, error, "
+                      "wall_s, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                      (h, status, canonical_json(settings), blob, error,
+                       None if wall_s is None else float(wall_s), _now()))
+
+    def finish_diagnosis(self, h: str, metrics: Mapping[str, Any], settings: Mapping[str, Any],
+                         wall_s: float | None = None) -> None:
+        """Store the done cell ``h``'s open-loop metrics (a :func:`capo.diagnose.diagnose` dict; NaN -> null),
+        computed with ``settings`` (e.g. ``{"frames": 512, "seed": 0}``), replacing any earlier diagnosis."""
+        self._write_diagnosis(h, "done", settings, metrics, None, wall_s)
+
+    def fail_diagnosis(self, h: str, error: str, settings: Mapping[str, Any], wall_s: float | None = None) -> None:
+        """Record that diagnosing the done cell ``h`` failed (a later grid run tries again)."""
+        self._write_diagnosis(h, "failed", settings, None, str(error), wall_s)
+
+    def diagnostics(self, status: str | Collection[str] | None = "done",
+                    settings: Mapping[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+        """cell hash -> ``{"status", "settings", "metrics", "error", "wall_s", "finished_at"}``.
+
+        Only cells that are done (a diagnosis of a cell that ran again is dropped with it);
+        ``status`` filters the diagnoses (None: any), ``settings`` keeps those computed with
+        exactly these settings. ``metrics`` nulls read back as NaN.
+        """
+        where, params = _as_filter("d.status", status) if status is not None else ("1", [])
+        sql = (f"SELECT d.* FROM diagnostics d JOIN runs r USING (cell_hash) WHERE r.status = 'done' AND {where} "
+               f"ORDER BY d.cell_hash")
+        want = None if settings is None else canonical_json(settings)
+        out = {}
+        for r in self._conn.execute(sql, params):
+            if want is not None and r["settings_json"] != want:
+                continue
+            metrics = None if r["metrics_json"] is None else {
+                k: float("nan") if v is None else v for k, v in json.loads(r["metrics_json"]).items()}
+            out[r["cell_hash"]] = {"status": r["status"], "settings": json.loads(r["settings_json"]),
+                                   "metrics": metrics, "error": r["error"], "wall_s": r["wall_s"],
+                                   "finished_at": r["finished_at"]}
+        return out

@@ -51,6 +51,27 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class DiagnoseGridConfig:
+    """The grid's diagnose stage (``[diagnose]``): open-loop scores of every done cell on held-out frames.
+
+    Not part of any cell's hash (:meth:`capo.grid.cells.Cell.to_dict`): switching it on, or
+    changing it, reruns only the diagnostics, never a cell.
+    """
+
+    frames: int = 0  # [frames] diagnostic test-configuration frames per planner; 0 = stage off
+    seed: int = 0  # diagnostic-episode seed list and the scored models' sampling seed
+    # [episodes] recorded in lockstep at once (capo.diagnose.DiagnoseConfig.batch_episodes; part of the
+    # frames' cache key): a few for a handful of frames, the default 16 for hundreds
+    batch_episodes: int = 16
+
+    def __post_init__(self) -> None:
+        if self.frames < 0:
+            raise ValueError(f"frames must be >= 0 (0 = off), got {self.frames}")
+        if self.batch_episodes < 1:
+            raise ValueError(f"batch_episodes must be >= 1, got {self.batch_episodes}")
+
+
+@dataclass(frozen=True)
 class GridConfig:
     """A whole grid: scenario x planners x (objectives x seeds + baselines)."""
 
@@ -66,6 +87,8 @@ class GridConfig:
     # Per-objective options (``[objective_options.grad_pred]`` in TOML), passed to the objective of
     # every trained cell with that name; part of those cells' hash. E.g. ``smooth_directions``.
     objective_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # The diagnose stage after the cells (``[diagnose]``); not in any cell's hash.
+    diagnose: DiagnoseGridConfig = field(default_factory=DiagnoseGridConfig)
 
     def validate(self) -> None:
         """Every plugin name resolves; a bad one is a ``ConfigError`` listing the known names."""
@@ -213,5 +236,5 @@ def load_grid_config(preset: str = "quick", overrides: Sequence[str] = ()) -> Gr
     return cfg
 
 
-__all__ = ["BASELINES", "ALL_OBJECTIVES", "ConfigError", "EvalConfig", "GridConfig", "build", "parse_override",
-           "preset_names", "load_grid_config"]
+__all__ = ["BASELINES", "ALL_OBJECTIVES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "GridConfig", "build",
+           "parse_override", "preset_names", "load_grid_config"]

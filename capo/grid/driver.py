@@ -2,14 +2,19 @@
 
 Only this process writes the store; workers return :class:`~capo.grid.cells.CellResult`s.
 Phase 1 collects one dataset per (planner, seed) with trained cells to run, phase 2 trains the
-shared NLL pretrainings (``train.init = "pretrained"``), phase 3 runs the cells.
+shared NLL pretrainings (``train.init = "pretrained"``), phase 3 runs the cells. Phase 4, the
+*diagnose stage* (``[diagnose] frames > 0``), scores every done cell of the grid that has no
+diagnosis with the current settings open-loop on held-out frames (:mod:`capo.diagnose`) and
+stores the metrics in the store's ``diagnostics`` table; a rerun on a finished store runs
+only the missing diagnoses.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+import traceback
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -38,6 +43,8 @@ class GridSummary:
     failed: list[str]
     hashes: list[str]
     wall_s: float
+    diagnosed: int = 0  # cells diagnosed by this run (the diagnose stage)
+    diagnose_failed: list[str] = field(default_factory=list)  # "label: error" of failed diagnoses
 
 
 def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int = 1, address: str | None = None,
@@ -88,25 +95,158 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                     stages.write("train", result.cell.label, result.train_s, cell=result.cell)
                     stages.write("eval", result.cell.label, result.eval_s, cell=result.cell)
                     _report_cell(bar, result, counted_episodes=ex.in_process)
+                diagnosed, diagnose_failed = _diagnose_stage(cfg, cells, store, ex, out, bar, stages)
         finally:
             ex.close()
-    return GridSummary(len(cells), skipped, len(todo), failed, hashes, time.perf_counter() - start)
+    return GridSummary(len(cells), skipped, len(todo), failed, hashes, time.perf_counter() - start, diagnosed,
+                       diagnose_failed)
+
+
+# ----------------------------------------------------------------------------- the diagnose stage
+
+def diagnose_settings(cfg: GridConfig) -> dict[str, Any]:
+    """What a stored diagnosis was computed with; a diagnosis with other settings is computed again."""
+    return asdict(cfg.diagnose)
+
+
+@dataclass
+class DiagnosisResult:
+    """One diagnose task's outcome (a worker returns it; the driver writes the store)."""
+
+    cell: Cell
+    metrics: dict[str, Any] | None
+    wall_s: float
+    error: str | None = None
+
+
+def diagnose_frames_task(cell: Cell, root: str, frames: int, seed: int,
+                         batch_episodes: int = 16) -> tuple[str, float, str | None]:
+    """Record (or load) the diagnostic frames and oracle weights of ``cell``'s planner, cached in ``root/diagnose``.
+
+    Returns (planner, seconds, error); never raises.
+    """
+    start = time.perf_counter()
+    try:
+        import torch
+
+        from capo.diagnose import DiagnoseConfig, diagnostic_frames
+        from capo.registry import planner_from_spec
+        from capo.scenarios import scenario_config
+
+        torch.set_num_threads(CELL_THREADS)
+        diagnostic_frames(scenario_config(cell.scenario, "test"), planner_from_spec(cell.planner_spec), frames,
+                          seed=seed, root=Path(root) / "diagnose", planner_spec=cell.planner_spec,
+                          diag=DiagnoseConfig(batch_episodes=batch_episodes))
+        return cell.planner, time.perf_counter() - start, None
+    except Exception:  # noqa: BLE001 - recorded for the planner's cells, never ends the grid
+        return cell.planner, time.perf_counter() - start, traceback.format_exc()
+
+
+def diagnose_cell_task(cell: Cell, root: str, frames: int, seed: int, checkpoint: str | None,
+                       collect: Any, batch_episodes: int = 16) -> DiagnosisResult:
+    """:func:`capo.diagnose.diagnose_model` of one done cell: its checkpoint (trained) or its baseline
+    predictor (constant velocity with its spread fitted on the planner's training data set
+    ``collect``, the grid's first seed's). Never raises: a failure comes back as ``error``."""
+    start = time.perf_counter()
+    try:
+        import torch
+
+        from capo.diagnose import DiagnoseConfig, diagnose_model
+        from capo.predictors.build import build_predictor
+        from capo.registry import planner_from_spec
+        from capo.scenarios import scenario_config
+
+        torch.set_num_threads(CELL_THREADS)
+        if cell.kind == "trained":
+            if checkpoint is None:
+                raise FileNotFoundError(f"{cell.label}: the store records no checkpoint artifact")
+            model = build_predictor(checkpoint, scenario_config(cell.scenario, "test"), seed=cell.seed)
+        else:
+            model = build_predictor(cell.objective, scenario_config(cell.scenario, "test"), seed=cell.seed)
+        planner = planner_from_spec(cell.planner_spec)
+        metrics = diagnose_model(planner, cell.planner_spec, model, cell.scenario, root, n_frames=frames, seed=seed,
+                                 collect=collect, diag=DiagnoseConfig(batch_episodes=batch_episodes))
+        return DiagnosisResult(cell, metrics, time.perf_counter() - start)
+    except Exception:  # noqa: BLE001 - one failing diagnosis must not end the grid; it is recorded
+        return DiagnosisResult(cell, None, time.perf_counter() - start, traceback.format_exc())
+
+
+def _diagnose_stage(cfg: GridConfig, cells: Sequence[Cell], store: Any, ex: Any, out: Path, bar: Progress,
+                    stages: StageLog) -> tuple[int, list[str]]:
+    """Diagnose every done cell of ``cells`` without a diagnosis of the current settings; (done, failures)."""
+    n = cfg.diagnose.frames
+    if n <= 0:
+        return 0, []
+    settings, batch = diagnose_settings(cfg), cfg.diagnose.batch_episodes
+    done, have = store.done_hashes(), store.diagnostics(settings=settings)
+    todo = [c for c in cells if c.hash in done and c.hash not in have]
+    if not todo:
+        return 0, []
+    bar.print(f"[bold]diagnose[/]: {len(todo)} cells without open-loop diagnostics ({n} frames per planner)")
+    bar.add("diagnose", "diagnoses", len(todo))
+    failures: list[str] = []
+    first = {}
+    for c in todo:
+        first.setdefault(c.planner, c)
+    frame_errors: dict[str, str] = {}
+    for planner, seconds, error in ex.map_unordered(
+            diagnose_frames_task, [(c, str(out), n, cfg.diagnose.seed, batch) for c in first.values()]):
+        stages.write("diagnose", f"{planner} frames", seconds, planner=planner)
+        if error is not None:
+            frame_errors[planner] = error
+            bar.print(f"  [red]diagnostic frames failed[/] for {planner}: {error.strip().splitlines()[-1]}")
+        else:
+            bar.print(f"  diagnostic frames of {planner} ({seconds:.0f} s)")
+    collect = replace(cfg.collect, seed=cfg.seeds[0])
+    args = []
+    for c in todo:
+        if c.planner in frame_errors:
+            result = DiagnosisResult(c, None, 0.0, frame_errors[c.planner])
+            _record_diagnosis(store, result, settings, failures, bar)
+            continue
+        ckpt = store.artifacts(c.hash).get("checkpoint", {}).get("path") if c.kind == "trained" else None
+        args.append((c, str(out), n, cfg.diagnose.seed, ckpt, collect, batch))
+    count = 0
+    for result in ex.map_unordered(diagnose_cell_task, args):
+        count += _record_diagnosis(store, result, settings, failures, bar)
+        stages.write("diagnose", result.cell.label, result.wall_s, cell=result.cell)
+    return count, failures
+
+
+def _record_diagnosis(store: Any, result: DiagnosisResult, settings: dict[str, Any], failures: list[str],
+                      bar: Progress) -> int:
+    """Write one diagnosis (or its failure) to the store; 1 when it succeeded."""
+    bar.advance("diagnose")
+    h = result.cell.hash
+    if result.error is None and result.metrics is not None:
+        store.finish_diagnosis(h, result.metrics, settings, result.wall_s)
+        m = result.metrics
+        bar.print(f"  diagnosed {result.cell.label}: ade {m['ade']:.3g} m, phantom {m['phantom_brake_rate']:.3g}, "
+                  f"missed {m['missed_brake_rate']:.3g} ({result.wall_s:.0f} s)")
+        return 1
+    error = result.error or "no metrics"
+    store.fail_diagnosis(h, error, settings, result.wall_s)
+    failures.append(f"{result.cell.label}: {error.strip().splitlines()[-1]}")
+    bar.print(f"  [red]diagnosis failed[/] {result.cell.label}: {error.strip().splitlines()[-1]}")
+    return 0
 
 
 class StageLog:
-    """Appends one JSON line per finished stage (collect, pretrain, train, eval) with its wall time [s]:
-    what ``benchmarks/grid.py`` breaks the grid's time down by."""
+    """Appends one JSON line per finished stage (collect, pretrain, train, eval, diagnose: a planner's
+    diagnostic frames, then each cell's diagnosis) with its wall time [s]: what ``benchmarks/grid.py``
+    breaks the grid's time down by."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
 
-    def write(self, stage: str, what: str, seconds: float, cell: Cell | None = None) -> None:
-        entry: dict[str, Any] = {"stage": stage, "what": what if cell is not None else Path(what).name,
+    def write(self, stage: str, what: str, seconds: float, cell: Cell | None = None,
+              planner: str | None = None) -> None:
+        entry: dict[str, Any] = {"stage": stage, "what": what if cell is not None or planner else Path(what).name,
                                  "wall_s": round(seconds, 3)}
         if cell is not None:
             entry.update(planner=cell.planner, objective=cell.objective, seed=cell.seed, kind=cell.kind)
         else:
-            entry["planner"] = Path(what).name.split("-")[0]
+            entry["planner"] = planner or Path(what).name.split("-")[0]
         with self.path.open("a") as f:
             f.write(json.dumps(entry) + "\n")
 
@@ -136,7 +276,8 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
     """Build the report of a results directory (restricted to ``hashes`` if given).
 
     The done cells' training logs go with it: the report's weight statistics and
-    degenerate rows (:func:`capo.report.weight_summary`).
+    degenerate rows (:func:`capo.report.weight_summary`); so do their stored open-loop
+    diagnostics (the diagnose stage): the report's diagnostic columns and correlations.
     """
     from capo.report import build_report
     from capo.store import ResultStore
@@ -149,7 +290,11 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
             rows = [r for r in rows if r["cell_hash"] in keep]
             runs = [r for r in runs if r["cell_hash"] in keep]
         train_logs = {r["cell_hash"]: store.train_log(r["cell_hash"]) for r in runs}
-    return build_report(rows, runs=runs, train_logs=train_logs)
+        diagnostics = {h: d["metrics"] for h, d in store.diagnostics().items() if d["metrics"] is not None}
+        if hashes is not None:
+            diagnostics = {h: m for h, m in diagnostics.items() if h in keep}
+    return build_report(rows, runs=runs, train_logs=train_logs, diagnostics=diagnostics)
 
 
-__all__ = ["GridSummary", "run_grid", "report_grid"]
+__all__ = ["GridSummary", "DiagnosisResult", "run_grid", "report_grid", "diagnose_settings", "diagnose_frames_task",
+           "diagnose_cell_task"]
