@@ -163,8 +163,9 @@ def _scatter_plot(report: Report, path: Path, x_metric: Metric, y_metric: Metric
         ax.set_ylabel(_axis_title(y_metric, y_metric.aggregate in ("rate", "count")))
         ax.grid(alpha=0.3)
     degenerate = any(r.degenerate for rs in report.rows.values() for r in rs)
-    fig.suptitle(title + " (95% intervals clustered by episode; green: ours, grey: reference"
-                 + (f"; hollow {DEGENERATE_MARK}: degenerate, all weights zero)" if degenerate else ")"))
+    fig.suptitle(title + "\n(95% intervals clustered by episode; green: ours, grey: reference"
+                 + (f"; hollow {DEGENERATE_MARK}: degenerate, all weights zero)" if degenerate else ")"),
+                 fontsize="small")
     fig.savefig(path, dpi=120)
 
 
