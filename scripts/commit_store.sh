@@ -12,7 +12,7 @@ assert busy == 0, "the writer held the database; try again"
 con.close()
 PY
 git add "$dir/results.sqlite" "$dir/stages.jsonl" "$dir/.gitignore"
-for sub in checkpoints pretrained diagnose; do [ -d "$dir/$sub" ] && git add "$dir/$sub"; done
+for sub in checkpoints pretrained; do [ -d "$dir/$sub" ] && git add "$dir/$sub"; done
 ls "$dir"/time-*.txt >/dev/null 2>&1 && git add "$dir"/time-*.txt
 tmp=$(mktemp); git show ":$dir/results.sqlite" > "$tmp"
 python - "$tmp" <<'PY'
