@@ -205,7 +205,13 @@ def cmd_table(args: argparse.Namespace) -> int:
     from capo.grid import report_grid
 
     _require_store(Path(args.dir))
-    report = report_grid(Path(args.dir))
+    if args.reference is not None:
+        from capo.registry import OBJECTIVES, PREDICTORS
+
+        known = sorted(set(OBJECTIVES.names()) | set(PREDICTORS.names()))
+        if args.reference not in known:
+            raise ValueError(f"unknown --reference {args.reference!r}; known: {', '.join(known)}")
+    report = report_grid(Path(args.dir), reference=args.reference)
     render = {"md": rp.to_markdown, "latex": rp.to_latex, "csv": rp.to_csv,
               "json": lambda r: json.dumps(rp.to_json(r), indent=2)}[args.format]
     print(render(report))
@@ -308,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("table", help="print the tables of a results directory")
     p.add_argument("dir")
     p.add_argument("--format", default="md", choices=["md", "latex", "csv", "json"])
+    p.add_argument("--reference", default=None,
+                   help="objective every other row is paired against (default nll; e.g. attention for Weight_alpha)")
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("plot", help="write PNG figures of a results directory")

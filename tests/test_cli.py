@@ -98,6 +98,11 @@ def test_grid_table_plot(tmp_path, capsys):
     for fmt in ("md", "latex", "csv", "json"):
         assert main(["table", str(out), "--format", fmt]) == 0
         assert capsys.readouterr().out.strip()
+    assert main(["table", str(out), "--reference", "cf_max"]) == 0  # pair against another arm
+    text = capsys.readouterr().out
+    assert "paired against" in text and "(cf_max)" in text and "(nll)" not in text
+    assert main(["table", str(out), "--reference", "nonsense"]) == 2
+    assert "known: " in capsys.readouterr().err
     assert main(["plot", str(out)]) == 0
     assert list(out.glob("*.png"))
     assert main(["grid", "--preset", "smoke", "--out", str(out), "eval.episodes=oops"]) == 2

@@ -272,14 +272,15 @@ def _report_cell(bar: Progress, result: CellResult, counted_episodes: bool) -> N
                   f"({result.wall_s:.0f} s)")
 
 
-def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
-    """Build the report of a results directory (restricted to ``hashes`` if given).
+def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str | None = None) -> Any:
+    """Build the report of a results directory (restricted to ``hashes`` if given); paired statistics
+    against ``reference`` (default :data:`capo.report.REFERENCE_OBJECTIVE`, ``nll``).
 
     The done cells' training logs go with it: the report's weight statistics and
     degenerate rows (:func:`capo.report.weight_summary`); so do their stored open-loop
     diagnostics (the diagnose stage): the report's diagnostic columns and correlations.
     """
-    from capo.report import build_report
+    from capo.report import REFERENCE_OBJECTIVE, build_report
     from capo.store import ResultStore
 
     with ResultStore(Path(out) / "results.sqlite") as store:
@@ -293,7 +294,8 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None) -> Any:
         diagnostics = {h: d["metrics"] for h, d in store.diagnostics().items() if d["metrics"] is not None}
         if hashes is not None:
             diagnostics = {h: m for h, m in diagnostics.items() if h in keep}
-    return build_report(rows, runs=runs, train_logs=train_logs, diagnostics=diagnostics)
+    return build_report(rows, runs=runs, train_logs=train_logs, diagnostics=diagnostics,
+                        reference=reference or REFERENCE_OBJECTIVE)
 
 
 __all__ = ["GridSummary", "DiagnosisResult", "run_grid", "report_grid", "diagnose_settings", "diagnose_frames_task",
