@@ -197,7 +197,11 @@ def cmd_grid(args: argparse.Namespace) -> int:
           f"in {summary.wall_s:.0f} s; tables and {len(plots)} plots in {out}/")
     for line in summary.failed:
         print(f"  failed: {line}")
-    return 1 if summary.failed else 0
+    if summary.diagnose_failed:  # recorded in the store and retried by the next run
+        print(f"{len(summary.diagnose_failed)} open-loop diagnoses failed:")
+        for line in summary.diagnose_failed:
+            print(f"  diagnose failed: {line}")
+    return 1 if summary.failed or summary.diagnose_failed else 0
 
 
 def cmd_table(args: argparse.Namespace) -> int:

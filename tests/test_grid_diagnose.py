@@ -85,7 +85,7 @@ def test_a_rerun_computes_no_diagnosis_again(grid):
     assert len(_stages(out)) == before
 
 
-def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path, monkeypatch):
+def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path, monkeypatch, capsys):
     src, summary = grid
     out = tmp_path / "old"
     out.mkdir()
@@ -105,9 +105,11 @@ def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path
         return real(cell, *args)
 
     monkeypatch.setattr(driver, "diagnose_cell_task", flaky)
-    first = run_grid(load_grid_config("smoke", TINY), out, progress=False)
-    assert first.ran == 0 and not first.failed and first.diagnosed == 2
-    assert first.diagnose_failed == ["idm/cf_max/s0: RuntimeError: boom"]
+    from capo.cli import main
+
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet", *TINY]) == 1
+    printed = capsys.readouterr().out
+    assert "0 run, 0 failed" in printed and "diagnose failed: idm/cf_max/s0: RuntimeError: boom" in printed
     with ResultStore(out / "results.sqlite") as store:
         failed = store.diagnostics(status="failed")
         assert [d["error"] for d in failed.values()] == ["Traceback ...\nRuntimeError: boom"]
