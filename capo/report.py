@@ -1249,15 +1249,16 @@ def to_csv(report: Report) -> str:
     return buf.getvalue()
 
 
-def _json_safe(x: Any) -> Any:
+def json_safe(x: Any) -> Any:
+    """``x`` with NaN/inf as None, numpy scalars as Python ones, mapping keys as strings (for ``json.dumps``)."""
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, Mapping):
-        return {str(k): _json_safe(v) for k, v in x.items()}
+        return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, np.generic):
-        return _json_safe(x.item())
+        return json_safe(x.item())
     return x
 
 
@@ -1302,7 +1303,7 @@ def to_json(report: Report) -> dict[str, Any]:
     statistics = {"se": SE_NOTE, "paired": paired_note(report),
                   "interval": "two-level cluster bootstrap (test episodes x training seeds), percentile",
                   "tests": {q.name: SIGN_FLIP if q.binary else PAIRED_T for q in paired_quantities()}}
-    return _json_safe({"reference": report.reference, "level": report.level, "resamples": report.resamples,
+    return json_safe({"reference": report.reference, "level": report.level, "resamples": report.resamples,
                        "bootstrap_seed": report.bootstrap_seed, "statistics": statistics, "protocol": protocol,
                        "planners": list(report.planners), "objectives": list(report.objectives), "tables": tables,
                        "matrix": matrix, "paired": paired, "notes": list(report.notes),

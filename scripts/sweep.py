@@ -61,7 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from capo.report import PairedQuantity, paired_quantities
+from capo.report import PairedQuantity, json_safe, paired_quantities
 from capo.stats import PairedTest, pair_arms, paired_test
 
 ARM, REFERENCE = "cf_max", "nll"
@@ -530,18 +530,6 @@ def to_csv(points: Sequence[SizePoint]) -> str:
     return buf.getvalue()
 
 
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Mapping):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.generic):
-        return _json_safe(x.item())
-    return x
-
-
 def plot(points: Sequence[SizePoint], path: Path, arm: str, reference: str, level: float) -> None:
     """Collision difference (pp) with its interval against training frames, one line per planner."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -590,7 +578,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     payload = {"arm": args.arm, "reference": args.reference, "level": args.level, "resamples": args.resamples,
                "bootstrap_seed": args.seed, "stores": list(args.stores),
                "units": {q.name: q.unit for q in paired_quantities()}, "rows": flat_rows(points), "notes": notes}
-    (out / "sweep.json").write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
+    (out / "sweep.json").write_text(json.dumps(json_safe(payload), indent=2) + "\n")
     plot(points, out / "sweep.png", args.arm, args.reference, args.level)
     print(md)
     print(f"wrote {out}/sweep.md, sweep.csv, sweep.json, sweep.png")
