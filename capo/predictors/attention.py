@@ -86,21 +86,37 @@ class MixtureDecoder(nn.Module):
         self.out = nn.Linear(hidden, modes * 4)
         self.logits = nn.Linear(context, modes)
 
-    def forward(self, context: Tensor, prior: Tensor) -> MixtureSameFamily:
-        """context [..., C], prior [..., T, 2] (m) -> mixture with batch [...], event [T, 2]."""
+    def forward(self, context: Tensor, prior: Tensor, valid: Tensor | None = None) -> MixtureSameFamily:
+        """context [..., C], prior [..., T, 2] (m) -> mixture with batch [...], event [T, 2].
+
+        ``valid`` [...] (bool, optional): only these rows are decoded; the others get the
+        prior as mean, unit scale and uniform mode weights (placeholders for masked agents).
+        Each row is computed on its own, so the valid rows come out as without the mask.
+        """
         lead = context.shape[:-1]
         ctx = context.reshape(-1, context.shape[-1])  # [M', C]
+        prior = prior.reshape(-1, self.horizon, 2)
+        index = None if valid is None else valid.reshape(-1).nonzero().squeeze(1)
+        if index is not None:
+            ctx, prior_rows = ctx[index], prior[index]
+        else:
+            prior_rows = prior
         tau = torch.linspace(0.0, 1.0, self.horizon, dtype=ctx.dtype)
         inputs = torch.cat([ctx[:, None].expand(-1, self.horizon, -1),
                             tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
         out, _ = self.gru(inputs, torch.tanh(self.init(ctx))[None])  # [M', T, H]
         raw = self.out(out).unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
         lag = self._lag.to(raw.dtype)
-        loc = prior.reshape(-1, 1, self.horizon, 2) + self.step_scale * (lag @ raw[..., :2])
+        loc = prior_rows[:, None] + self.step_scale * (lag @ raw[..., :2])
         var = lag.square() @ torch.exp(2.0 * self.log_scale_gain * raw[..., 2:])
         scale = self.min_std + self.step_scale * var.sqrt()
+        logits = self.logits(ctx)
+        if index is not None:  # scatter the valid rows into placeholders
+            loc = prior[:, None].expand(-1, self.modes, -1, -1).index_copy(0, index, loc)
+            scale = torch.ones_like(loc).index_copy(0, index, scale)
+            logits = logits.new_zeros(prior.shape[0], self.modes).index_copy(0, index, logits)
         comp = Independent(Normal(loc.unflatten(0, lead), scale.unflatten(0, lead)), 2)
-        return MixtureSameFamily(Categorical(logits=self.logits(ctx).unflatten(0, lead)), comp)
+        return MixtureSameFamily(Categorical(logits=logits.unflatten(0, lead)), comp)
 
 
 def rsample_mixture(dist: MixtureSameFamily, k: int, batch: SceneBatch | None = None) -> Tensor:
@@ -176,18 +192,39 @@ class AttentionPredictor(Predictor):
     def config_dict(self) -> dict[str, Any]:
         return {"seed": self.seed, **asdict(self.config)}
 
-    def forward(self, batch: SceneBatch) -> AttentionOutput:
+    def _agents(self, batch: SceneBatch, valid_only: bool) -> tuple[Tensor, Tensor, Tensor]:
+        """Agent encodings -> (h_agent [B, N, H], velocity [B, N, 2] m/s, origin [B, N, 2] m).
+
+        ``valid_only`` encodes the valid agents only (zeros for masked ones, which never reach
+        an output): the sampling path, where padding is two thirds of the slots. Training
+        (``forward``) encodes every slot: the same values for valid agents, but the summed
+        weight gradients would differ by float rounding, and Adam turns rounding noise in the
+        attention's key bias (whose gradient is zero in exact arithmetic) into real steps.
+        """
         c, dtype = self.config, self.relative.weight.dtype
         b, n = batch.mask.shape
-        valid = batch.mask
-        # Agents: agent-centred pasts, masked agents zeroed.
         past_rel, origin = agent_frames(batch)
         past_rel, origin = past_rel.to(dtype), origin.to(dtype)
-        feats = road_features(past_rel, past_rel[..., 0, :], origin, dt=self.dt, geometry=self.geometry,
+        rows, row_origin = past_rel.flatten(0, 1), origin.flatten(0, 1)  # [B*N, P, 2], [B*N, 2]
+        index = batch.mask.flatten().nonzero().squeeze(1) if valid_only else None
+        if index is not None:
+            rows, row_origin = rows[index], row_origin[index]
+        feats = road_features(rows, rows[:, 0], row_origin, dt=self.dt, geometry=self.geometry,
                               position_scale=c.position_scale, velocity_scale=c.velocity_scale)
-        _, h_agent = self.agent_encoder(feats.flatten(0, 1))
-        h_agent = h_agent[0].unflatten(0, (b, n))  # [B, N, H]
+        _, h = self.agent_encoder(feats)
+        h = h[0] if index is None else h.new_zeros(b * n, h.shape[-1]).index_copy(0, index, h[0])
         vel = (past_rel[..., -1, :] - past_rel[..., -2, :]) / self.dt if past_rel.shape[2] > 1 else past_rel[..., -1, :]
+        return h.unflatten(0, (b, n)), vel, origin
+
+    def _agent_dist(self, h_agent: Tensor, vel: Tensor, valid: Tensor | None) -> MixtureSameFamily:
+        """The agent decoder (it reads each agent's own encoding only), on ``valid`` rows if given."""
+        steps = torch.arange(1, self.horizon + 1, dtype=vel.dtype) * self.dt  # [T] s
+        return self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None], valid=valid)
+
+    def forward(self, batch: SceneBatch) -> AttentionOutput:
+        c, dtype = self.config, self.relative.weight.dtype
+        valid = batch.mask
+        h_agent, vel, origin = self._agents(batch, valid_only=False)
         # Ego: ego-centred past plus speed and acceleration.
         ego_past = batch.ego_past.to(dtype)
         ego_now = ego_past[:, -1]  # [B, 2]
@@ -210,7 +247,7 @@ class AttentionPredictor(Predictor):
         weights = weights[:, :, 0].mean(dim=1)  # [B, 1+N]
         # Decoders; priors are constant-velocity extrapolations.
         steps = torch.arange(1, self.horizon + 1, dtype=dtype) * self.dt  # [T] s
-        agent_dist = self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None])
+        agent_dist = self._agent_dist(h_agent, vel, valid=None)
         ego_dist = self.ego_decoder(attended[:, 0], ego_vel[:, None] * steps[:, None])
         return AttentionOutput(agent_dist=agent_dist, ego_dist=ego_dist, alpha=weights[:, 1:],
                                alpha_ego=weights[:, 0], agent_origin=origin, ego_origin=ego_now)
@@ -234,9 +271,14 @@ class AttentionPredictor(Predictor):
         return out.ego_dist.log_prob(batch.ego_future.to(out.ego_origin.dtype) - out.ego_origin[:, None])
 
     def sample(self, batch: SceneBatch, k: int) -> Tensor:
-        """-> [B, N, K, T, 2] absolute futures; reparameterised within the drawn mode."""
-        out = self(batch)
-        return rsample_mixture(out.agent_dist, k, batch) + out.agent_origin[:, :, None, None]
+        """-> [B, N, K, T, 2] absolute futures; reparameterised within the drawn mode.
+
+        Agents attend to nobody, so this runs the agent encoder and decoder only (no ego
+        encoder, attention or ego decoder): the same numbers as ``forward``'s ``agent_dist``.
+        Masked agents' samples sit at the origin (0); nothing reads them.
+        """
+        h_agent, vel, origin = self._agents(batch, valid_only=True)
+        return rsample_mixture(self._agent_dist(h_agent, vel, batch.mask), k, batch) + origin[:, :, None, None]
 
     def sample_ego(self, batch: SceneBatch, k: int) -> Tensor:
         """-> [B, K, T, 2] absolute ego futures."""

@@ -205,6 +205,45 @@ def test_fully_masked_scene(name: str, batch: SceneBatch) -> None:
         assert (out.alpha == 0).all()
 
 
+def _padded(batch: SceneBatch, extra: int) -> SceneBatch:
+    """The batch with ``extra`` more agent slots, all masked (arbitrary finite tracks)."""
+    def pad(x: torch.Tensor, value: float) -> torch.Tensor:
+        return torch.cat([x, torch.full((x.shape[0], extra, *x.shape[2:]), value, dtype=x.dtype)], dim=1)
+
+    return replace(batch, agents_past=pad(batch.agents_past, 7.0), agents_future=pad(batch.agents_future, -3.0),
+                   mask=pad(batch.mask, False))
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_padding_slots_change_no_number(name: str, batch: SceneBatch) -> None:
+    """Closed-loop batches are mostly padding; valid agents' numbers must be exactly those
+    of the unpadded batch (the models compute valid rows only), keyed samples included."""
+    model = build(name)
+    keyed = replace(batch, noise_seed=torch.arange(B, dtype=torch.int64) + 11, noise_step=4)
+    padded = _padded(keyed, 6)
+    m = batch.mask
+    with torch.no_grad():
+        assert torch.equal(model.log_prob(keyed)[m], model.log_prob(padded)[:, :N][m])
+        assert torch.equal(model.sample(keyed, 3)[m], model.sample(padded, 3)[:, :N][m])
+        if isinstance(model, AttentionPredictor):
+            a, b = model(keyed), model(padded)
+            assert torch.equal(a.alpha, b.alpha[:, :N]) and torch.equal(a.alpha_ego, b.alpha_ego)
+            assert torch.equal(model.ego_log_prob(keyed), model.ego_log_prob(padded))
+
+
+def test_attention_sample_is_forward_agent_dist(batch: SceneBatch) -> None:
+    """``sample`` skips the ego branch; its draws are those of ``forward``'s agent distribution."""
+    from capo.predictors.attention import rsample_mixture
+
+    model = build("attention")
+    keyed = replace(batch, noise_seed=torch.arange(B, dtype=torch.int64), noise_step=2)
+    m = batch.mask
+    with torch.no_grad():
+        out = model(keyed)
+        full = rsample_mixture(out.agent_dist, 5, keyed) + out.agent_origin[:, :, None, None]
+        assert torch.equal(model.sample(keyed, 5)[m], full[m])
+
+
 # --- R2P2 ----------------------------------------------------------------------------
 
 
@@ -338,10 +377,11 @@ def test_attention_sample_moments(batch: SceneBatch) -> None:
         samples = model.sample(batch, k)  # [B, N, K, T, 2]
         torch.manual_seed(1)
         ego = model.sample_ego(batch, k)  # [B, K, T, 2]
-    for draws, dist, origin in ((samples, out.agent_dist, out.agent_origin[:, :, None]),
-                                (ego, out.ego_dist, out.ego_origin[:, None])):
-        mean, var = dist.mean + origin, dist.variance
-        emp_mean, emp_var = draws.mean(dim=-3), draws.var(dim=-3)
+    m = batch.mask  # masked agents' samples are placeholders (sample skips them)
+    for draws, dist, origin, keep in ((samples, out.agent_dist, out.agent_origin[:, :, None], m),
+                                      (ego, out.ego_dist, out.ego_origin[:, None], torch.ones(B, dtype=torch.bool))):
+        mean, var = (dist.mean + origin)[keep], dist.variance[keep]
+        emp_mean, emp_var = draws.mean(dim=-3)[keep], draws.var(dim=-3)[keep]
         assert ((emp_mean - mean).abs() < 5 * (var / k).sqrt() + 1e-3).all()
         assert ((emp_var - var).abs() < 0.2 * var).all()
 
