@@ -1,0 +1,99 @@
+"""Closed-loop prediction cost: the attention predictor's ``sample`` against sampling its full forward.
+
+    python benchmarks/predict.py [--episodes 32] [--k 1] [--repeats 3] [--checkpoint PATH]
+
+The batches are those a closed-loop evaluation feeds a predictor: recorded at every planning
+step of ``--episodes`` test episodes of the jaywalk scenario (IDM, constant-velocity
+predictions, common-random-number keys set), so most agent slots are padding.
+
+(a) ``AttentionPredictor.sample``: the agent encoder and decoder on the valid agents only;
+(b) the natural alternative, the full ``forward`` (every slot, ego encoder, attention, ego
+    decoder) and a draw from its ``agent_dist`` with the same keyed noise.
+
+Both sides draw the same numbers (checked bitwise on valid agents and printed). A default
+attention model is timed unless ``--checkpoint`` names a trained one (the cost does not
+depend on the weights). Best and median of ``--repeats`` passes over all batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from capo.batch import SceneBatch  # noqa: E402
+from capo.evaluate import episode_seeds, run_episodes  # noqa: E402
+from capo.predictors.attention import AttentionPredictor, rsample_mixture  # noqa: E402
+from capo.predictors.build import build_predictor  # noqa: E402
+from capo.registry import make_planner  # noqa: E402
+from capo.scenarios import scenario_config  # noqa: E402
+
+
+class _Batches:
+    """Recorder of every closed-loop batch."""
+
+    def __init__(self) -> None:
+        self.batches: list[SceneBatch] = []
+
+    def record(self, sim, idx, batch: SceneBatch) -> None:  # noqa: ANN001 - evaluate's Recorder protocol
+        self.batches.append(batch)
+
+    def finish(self, sim) -> None:  # noqa: ANN001
+        pass
+
+
+def full_forward_sample(model: AttentionPredictor, batch: SceneBatch, k: int) -> torch.Tensor:
+    """What ``sample`` did before it skipped padding and the ego branch: [B, N, K, T, 2]."""
+    out = model(batch)
+    return rsample_mixture(out.agent_dist, k, batch) + out.agent_origin[:, :, None, None]
+
+
+def timed(fn, batches: list[SceneBatch], k: int, repeats: int) -> list[float]:  # noqa: ANN001
+    walls = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        with torch.no_grad():
+            for batch in batches:
+                fn(batch, k)
+        walls.append(time.perf_counter() - start)
+    return walls
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--k", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--checkpoint", default="")
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # as in a grid worker
+
+    cfg = scenario_config("jaywalk", "test")
+    recorder = _Batches()
+    run_episodes(cfg, make_planner("idm"), build_predictor("constant_velocity", cfg), episode_seeds(10, args.episodes),
+                 1, recorder=recorder)
+    batches = recorder.batches
+    slots = sum(b.mask.numel() for b in batches)
+    valid = sum(int(b.mask.sum()) for b in batches)
+    model = build_predictor(args.checkpoint, cfg) if args.checkpoint else AttentionPredictor(cfg, seed=0)
+    model.eval()
+    with torch.no_grad():
+        same = all(torch.equal(model.sample(b, args.k)[b.mask], full_forward_sample(model, b, args.k)[b.mask])
+                   for b in batches)
+    ours = timed(model.sample, batches, args.k, args.repeats)
+    alt = timed(lambda b, k: full_forward_sample(model, b, k), batches, args.k, args.repeats)
+    print(f"{len(batches)} closed-loop batches of {args.episodes} episodes: {valid} valid agents in {slots} slots "
+          f"({100 * valid / slots:.0f} %), K = {args.k}; same samples on valid agents: {same}")
+    print(f"sample (valid agents, agent branch) best {min(ours):6.2f} s  median {statistics.median(ours):6.2f} s")
+    print(f"full forward + draw                 best {min(alt):6.2f} s  median {statistics.median(alt):6.2f} s")
+    print(f"ratio (full / sample, best): {min(alt) / min(ours):.2f}x")
+
+
+if __name__ == "__main__":
+    main()
