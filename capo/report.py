@@ -376,7 +376,10 @@ def paired_note(report: Report) -> str:
             f"{int(round(100 * report.level))}% percentile two-level bootstrap resampling test episodes (each with "
             f"all its seeds) and training seeds, {report.resamples} resamples, seed {report.bootstrap_seed}; "
             f"p: {SIGN_FLIP} test of the d for collisions, success and timeouts (exact McNemar with one seed), "
-            f"{PAIRED_T}-test of the d for speed. Episodes: paired test episodes; Seeds: training seeds per episode; "
+            f"{PAIRED_T}-test of the d for speed; p treats the training seeds as fixed (it asks whether these "
+            f"trained models differ on this episode population), the interval also resamples seeds, so with few "
+            f"seeds p can be far smaller than the interval's width suggests. Episodes: paired test episodes; "
+            f"Seeds: training seeds per episode; "
             f"Unpaired: episodes of either arm dropped for want of a partner.")
 
 
