@@ -943,7 +943,8 @@ def _diff_text(t: PairedTest, q: PairedQuantity) -> str:
             f"{_signed(q.scale * t.ci_high, d)}]")
 
 
-def _p_text(p: float) -> str:
+def format_p(p: float) -> str:
+    """A p-value to 3 significant digits (n/a when undefined)."""
     return f"{p:.3g}" if math.isfinite(p) else "n/a"
 
 
@@ -962,7 +963,7 @@ def _paired_tables(report: Report) -> tuple[_Table, ...]:
                      _Cell(str(pc.seeds)), _Cell(str(pc.unpaired))]
             for q in quantities:
                 t = pc.tests[q.name]
-                cells += [_Cell(_diff_text(t, q)), _Cell(_p_text(t.p_value))]
+                cells += [_Cell(_diff_text(t, q)), _Cell(format_p(t.p_value))]
             lines.append(tuple(cells))
         if lines:
             title = f"Planner {planner}: paired against {objective_info(report.reference).label} ({report.reference})"

@@ -61,7 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from capo.report import PairedQuantity, json_safe, paired_quantities
+from capo.report import PairedQuantity, format_p, json_safe, paired_quantities
 from capo.stats import PairedTest, pair_arms, paired_test
 
 ARM, REFERENCE = "cf_max", "nll"
@@ -513,7 +513,7 @@ def to_markdown(points: Sequence[SizePoint], notes: Sequence[str], arm: str, ref
             for q in quantities:
                 d = q.digits
                 cells += [f"{_fmt(row[f'{q.name}_diff'], d)} [{_fmt(row[f'{q.name}_ci_low'], d)}, "
-                          f"{_fmt(row[f'{q.name}_ci_high'], d)}]", _fmt(row[f"{q.name}_p_value"], 3, signed=False)]
+                          f"{_fmt(row[f'{q.name}_ci_high'], d)}]", format_p(row[f"{q.name}_p_value"])]
         lines.append("| " + " | ".join(cells) + " |")
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
