@@ -275,7 +275,7 @@ class AttentionPredictor(Predictor):
 
         Agents attend to nobody, so this runs the agent encoder and decoder only (no ego
         encoder, attention or ego decoder): the same numbers as ``forward``'s ``agent_dist``.
-        Masked agents' samples sit at the origin (0); nothing reads them.
+        Masked agents' samples are placeholders (unit-scale noise around 0); nothing reads them.
         """
         h_agent, vel, origin = self._agents(batch, valid_only=True)
         return rsample_mixture(self._agent_dist(h_agent, vel, batch.mask), k, batch) + origin[:, :, None, None]
