@@ -38,8 +38,25 @@ def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geome
     """
     full = torch.cat([prev[..., None, :], rel], dim=-2)
     vel = full.diff(dim=-2) / dt  # [..., L, 2] m/s
-    x = rel[..., 0] + origin[..., None, 0]
-    y = rel[..., 1] + origin[..., None, 1]
+    return _features(rel, vel, rel[..., 0] + origin[..., None, 0], rel[..., 1] + origin[..., None, 1],
+                     geometry, position_scale, velocity_scale)
+
+
+def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geometry: RoadGeometry,
+                  position_scale: float, velocity_scale: float) -> Tensor:
+    """:func:`road_features` of one step: rel, prev, origin [..., 2] -> [..., N_ROAD_FEATURES].
+
+    Equal, bit for bit, to ``road_features(rel[..., None, :], prev, origin)[..., 0, :]`` (the same
+    floating-point operations on the same values) without the length-1 axis, the concatenation
+    and the difference along it: the sampling loop calls it once per step.
+    """
+    return _features(rel, (rel - prev) / dt, rel[..., 0] + origin[..., 0], rel[..., 1] + origin[..., 1],
+                     geometry, position_scale, velocity_scale)
+
+
+def _features(rel: Tensor, vel: Tensor, x: Tensor, y: Tensor, geometry: RoadGeometry, position_scale: float,
+              velocity_scale: float) -> Tensor:
+    """rel, vel [..., 2] (m, m/s) and absolute x, y [...] (m) -> [..., N_ROAD_FEATURES] (see road_features)."""
     y_left = geometry.y_curb_left
     curb = torch.minimum(y.abs(), (y - y_left).abs())  # [m] to the nearest curb
     depth = torch.minimum(y, y_left - y)  # [m] into the road (negative on a sidewalk)
@@ -279,6 +296,12 @@ class R2P2Predictor(Predictor):
         [V * K, T, 2] draw for the V valid agents), or in closed loop (``batch.noise_seed``)
         :func:`~capo.predictors.base.standard_normal`, so cells share it episode by episode.
         """
+        samples, logq = self._rollout(batch, k, with_log_prob=True)
+        assert logq is not None
+        return samples, logq
+
+    def _rollout(self, batch: SceneBatch, k: int, with_log_prob: bool) -> tuple[Tensor, Tensor | None]:
+        """The autoregressive sampler: samples [B, N, K, T, 2] and, if asked, their log q [B, N, K]."""
         b, n = batch.mask.shape
         index, h0, prev, origin = self._encode(batch)
         dtype = h0.dtype
@@ -292,22 +315,35 @@ class R2P2Predictor(Predictor):
             z = standard_normal(batch, k, self.horizon, dtype).flatten(0, 1)[index].flatten(0, 1)
         gru = self.decoder  # stepped with its own weights, one cell call per step
         weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+        c = self.config
+        # Without autograd the one-step features skip road_features' concatenation and difference
+        # (same values, bit for bit). Under autograd the graph of road_features is kept: the other
+        # graph sums the gradient into S_{t-2} in another order, which changes training by rounding.
+        fast = not torch.is_grad_enabled()
         steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
         for t in range(self.horizon):
-            h = torch.gru_cell(self._features(prev1[:, None], prev2, origin_k)[:, 0], h, *weights)
+            if fast:
+                feats = step_features(prev1, prev2, origin_k, dt=self.dt, geometry=self.geometry,
+                                      position_scale=c.position_scale, velocity_scale=c.velocity_scale)
+            else:
+                feats = self._features(prev1[:, None], prev2, origin_k)[:, 0]
+            h = torch.gru_cell(feats, h, *weights)
             m, s = self._head(h)
             nxt = 2 * prev1 - prev2 + m + (expm2(s) @ z[:, t, :, None])[..., 0]
-            trace = trace + s.diagonal(dim1=-2, dim2=-1).sum(-1)
+            if with_log_prob:
+                trace = trace + s.diagonal(dim1=-2, dim2=-1).sum(-1)
             steps.append(nxt)
             prev2, prev1 = prev1, nxt
         v = index.shape[0]
         rel = torch.stack(steps, dim=1).unflatten(0, (v, k))  # [V, K, T, 2]
-        logq = (-0.5 * z.square().sum((-2, -1)) - self.horizon * LOG_2PI - trace).unflatten(0, (v, k))
         now = batch.agents_past[:, :, -1].to(dtype).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
         fill = now[:, :, None, None].expand(b, n, k, self.horizon, 2).contiguous()
         samples = self._scatter(rel + origin[:, None, None], index, b, n, fill=fill)
+        if not with_log_prob:
+            return samples, None
+        logq = (-0.5 * z.square().sum((-2, -1)) - self.horizon * LOG_2PI - trace).unflatten(0, (v, k))
         return samples, self._scatter(logq, index, b, n)
 
     def sample(self, batch: SceneBatch, k: int) -> Tensor:
-        """-> [B, N, K, T, 2] reparameterised futures (absolute, m)."""
-        return self.sample_with_log_prob(batch, k)[0]
+        """-> [B, N, K, T, 2] reparameterised futures (absolute, m); the log q is not formed."""
+        return self._rollout(batch, k, with_log_prob=False)[0]

@@ -14,7 +14,7 @@ from torch.distributions import MultivariateNormal
 from capo.batch import SceneBatch
 from capo.predictors.attention import AttentionPredictor, MixtureDecoder
 from capo.predictors.checkpoint import CheckpointError, load_predictor, save_predictor
-from capo.predictors.r2p2 import N_ROAD_FEATURES, R2P2Predictor, expm2, road_features
+from capo.predictors.r2p2 import N_ROAD_FEATURES, R2P2Predictor, expm2, road_features, step_features
 from capo.registry import PREDICTORS, register_predictor
 from planners.base import RoadSpec
 from scenarios.jaywalk import JaywalkConfig, RoadGeometry
@@ -413,3 +413,21 @@ def test_attention_weights(batch: SceneBatch) -> None:
     assert torch.allclose(out.alpha_ego[3], torch.tensor(1.0))
     assert tuple(out.agent_dist.batch_shape) == (B, N) and tuple(out.agent_dist.event_shape) == (T, 2)
     assert tuple(out.ego_dist.batch_shape) == (B,) and tuple(out.ego_dist.event_shape) == (T, 2)
+
+
+def test_step_features_equal_road_features_bitwise() -> None:
+    """The sampling loop's one-step features are road_features' of a length-1 path, bit for bit."""
+    g = torch.Generator().manual_seed(3)
+    geo = RoadGeometry()
+    rel, prev = torch.randn(257, 2, generator=g), torch.randn(257, 2, generator=g)
+    origin = torch.stack([torch.rand(257, generator=g) * 200.0 - 30.0, torch.rand(257, generator=g) * 12.0 - 3.0], 1)
+    kw = dict(dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
+    assert torch.equal(step_features(rel, prev, origin, **kw), road_features(rel[:, None], prev, origin, **kw)[:, 0])
+
+
+def test_r2p2_sample_is_sample_with_log_prob_bitwise(batch: SceneBatch) -> None:
+    """``sample`` skips the log q but draws the very same futures (closed-loop keyed noise)."""
+    model = build("r2p2")
+    keyed = replace(batch, noise_seed=torch.arange(B, dtype=torch.int64), noise_step=3)
+    with torch.no_grad():
+        assert torch.equal(model.sample(keyed, 3), model.sample_with_log_prob(keyed, 3)[0])
