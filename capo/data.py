@@ -108,61 +108,80 @@ class FrameDataset:
         return cls(**{f: arrays[f] for f in FIELDS}, road=RoadSpec(**sidecar["road"]))
 
 
-class _FrameRecorder:
-    """Keeps observed agents of every ``stride``-th step; futures are cut from the history at the end."""
+class FrameRecorder:
+    """Keeps observed agents of every ``stride``-th step; futures are cut from the history at the end.
+
+    Frames: observed agents first (the rest is padding, dropped), only steps whose ego future
+    lies inside the episode. A subclass adds per-step arrays with an agent axis through
+    :meth:`extras` (e.g. the diagnose stage's oracle samples), cut like ``agents_past``.
+    """
 
     def __init__(self, cfg: ScenarioConfig, stride: int, seeds: list[int]) -> None:
         self.cfg = cfg
         self.stride = stride
         self.seeds = torch.tensor(seeds, dtype=torch.int64)  # [E] of the batch being recorded
-        self.items: list[tuple[int, Tensor, SceneBatch, Tensor]] = []
+        self.items: list[tuple[int, Tensor, SceneBatch, Tensor, dict[str, Tensor]]] = []
         self.frames: list[dict[str, Tensor]] = []
+
+    def extras(self, batch: SceneBatch) -> dict[str, Tensor]:
+        """Arrays ``[E', N, ...]`` to keep with this step's frame, drawn at recording time (none here)."""
+        return {}
 
     def record(self, sim: Simulation, idx: Tensor, batch: SceneBatch) -> None:
         if sim.t % self.stride:
             return
-        # Observed agents first; the rest is padding we drop.
-        order = torch.sort((~batch.mask).to(torch.int8), dim=1, stable=True).indices
+        order = torch.sort((~batch.mask).to(torch.int8), dim=1, stable=True).indices  # observed agents first
         width = int(batch.mask.sum(dim=1).max()) if batch.n_agents else 0
-        self.items.append((sim.t, idx, batch, order[:, :width]))
+        self.items.append((sim.t, idx, batch, order[:, :width], self.extras(batch)))
 
     def finish(self, sim: Simulation) -> None:
         horizon = self.cfg.future_steps
         ego_x = torch.stack(sim.ego_history, dim=1)  # [E, P - 1 + steps + 1]
         lane_y = self.cfg.lane_center
         offset = self.cfg.past_steps - 1  # ego_history index of step 0
-        for t, idx, batch, order in self.items:
-            # Only frames whose ego future lies inside its episode.
+        for t, idx, batch, order, extras in self.items:
             keep = sim.steps_taken[idx] >= t + horizon
             if not keep.any():
                 continue
             sel = keep.nonzero().squeeze(1)
             o = order[sel]
-            b, w = o.shape
-            gather = lambda x: x[sel].gather(1, o.view(b, w, *([1] * (x.dim() - 2))).expand(b, w, *x.shape[2:]))  # noqa: E731
             fut_x = ego_x[idx[sel], offset + t + 1: offset + t + 1 + horizon]
             self.frames.append({
                 "ego": batch.ego[sel], "ego_past": batch.ego_past[sel],
                 "ego_future": torch.stack([fut_x, torch.full_like(fut_x, lane_y)], dim=-1),
-                "agents_past": gather(batch.agents_past),
-                "agents_future": gather(sim.realised_futures(t)[idx]),
-                "mask": gather(batch.mask),
+                "agents_past": gather_agents(batch.agents_past[sel], o),
+                "agents_future": gather_agents(sim.realised_futures(t)[idx][sel], o),
+                "mask": gather_agents(batch.mask[sel], o),
+                **{k: gather_agents(v[sel], o) for k, v in extras.items()},
                 "episode": self.seeds[idx[sel]],
             })
 
 
-def _pad_cat(frames: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-    n = max((f["mask"].shape[1] for f in frames), default=0)
-    out: dict[str, list[Tensor]] = {k: [] for k in FIELDS}
+def gather_agents(x: Tensor, order: Tensor) -> Tensor:
+    """``x [B, N, ...]`` -> ``[B, W, ...]``: the agent slots ``order [B, W]``."""
+    b, w = order.shape
+    return x.gather(1, order.view(b, w, *([1] * (x.dim() - 2))).expand(b, w, *x.shape[2:]))
+
+
+AGENT_FIELDS = ("agents_past", "agents_future", "mask")  # frame arrays with an agent axis
+
+
+def pad_cat(frames: list[dict[str, Tensor]], agent_keys: tuple[str, ...] = AGENT_FIELDS) -> dict[str, Tensor]:
+    """Concatenate frames (the keys of the first), padding the ``agent_keys`` arrays to the widest frame.
+
+    Padding slots are masked; their other arrays copy the frame's first slot (zeros in a frame
+    without agents), so they stay finite and inside the scene.
+    """
+    n = max(f["mask"].shape[1] for f in frames)
+    out: dict[str, list[Tensor]] = {k: [] for k in frames[0]}
     for f in frames:
         pad = n - f["mask"].shape[1]
-        for k in FIELDS:
+        for k in out:
             x = f[k]
-            if k.startswith("agents") or k == "mask":
-                if pad:
-                    filler = x[:, :1].expand(-1, pad, *x.shape[2:]) if x.shape[1] else torch.zeros(
-                        x.shape[0], pad, *x.shape[2:], dtype=x.dtype)
-                    x = torch.cat([x, torch.zeros_like(filler) if k == "mask" else filler], dim=1)
+            if pad and k in agent_keys:
+                filler = x[:, :1].expand(-1, pad, *x.shape[2:]) if x.shape[1] else torch.zeros(
+                    x.shape[0], pad, *x.shape[2:], dtype=x.dtype)
+                x = torch.cat([x, torch.zeros_like(filler) if k == "mask" else filler], dim=1)
             out[k].append(x)
     return {k: torch.cat(v) for k, v in out.items()}
 
@@ -175,13 +194,13 @@ def collect(cfg: ScenarioConfig, planner: Planner, collect_cfg: CollectConfig,
     oracle = OraclePredictor(cfg, seed=collect_cfg.seed)
     for start in range(0, len(seeds), collect_cfg.batch_episodes):
         chunk = seeds[start:start + collect_cfg.batch_episodes]
-        rec = _FrameRecorder(cfg, collect_cfg.frame_stride, chunk)
+        rec = FrameRecorder(cfg, collect_cfg.frame_stride, chunk)
         run_episodes(cfg, planner, oracle, chunk, collect_cfg.oracle_k,
                      on_episode_done=on_episode_done, recorder=rec)
         frames.extend(rec.frames)
     if not frames:
         raise ValueError("collection recorded no frame (episodes too short for the prediction horizon?)")
-    arrays = _pad_cat(frames)
+    arrays = pad_cat(frames)
     return FrameDataset(**arrays, road=road_spec(cfg))
 
 

@@ -70,14 +70,14 @@ from torch import Tensor
 
 from capo.batch import SceneBatch
 from capo.counterfactual import counterfactual_weights
-from capo.data import FIELDS, CollectConfig, FrameDataset, load_or_collect
+from capo.data import AGENT_FIELDS, FIELDS, CollectConfig, FrameDataset, FrameRecorder, load_or_collect, pad_cat
 from capo.evaluate import road_spec, run_episodes
 from capo.predictors.base import Predictor, check_futures
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
 from capo.seeds import episode_list
 from planners.base import Planner, as_planner
-from scenarios.base import ScenarioConfig, Simulation
+from scenarios.base import ScenarioConfig
 
 __all__ = ["KEYS", "COUNT_KEYS", "DiagnoseConfig", "DiagnosticFrames", "diagnose", "diagnostic_frames",
            "record_frames", "oracle_weights", "fitted_constant_velocity", "diagnose_model", "run_diagnose",
@@ -166,71 +166,22 @@ def _extras_path(path: Path) -> Path:
     return path.with_name(path.stem + ".oracle.safetensors")
 
 
-class _DiagnosticRecorder:
-    """Records every ``stride``-th step's observed agents, their true futures and ``K`` oracle samples.
+class _DiagnosticRecorder(FrameRecorder):
+    """The expert recorder's frames (:class:`capo.data.FrameRecorder`) plus ``K`` oracle samples.
 
-    Frames are cut as :mod:`capo.data`'s expert recorder cuts them (observed agents
-    first; only steps whose ego future lies inside the episode), plus the episode seed
-    and the oracle's samples, drawn at recording time (the oracle needs
-    ``batch.sim_state``) from an oracle with its own generator, so the expert's driving
-    is not perturbed.
+    The samples are drawn at recording time (the oracle needs ``batch.sim_state``) from an
+    oracle with its own generator, so the expert's driving is not perturbed.
     """
 
     def __init__(self, cfg: ScenarioConfig, stride: int, seeds: list[int], oracle: OraclePredictor, k: int) -> None:
-        self.cfg, self.stride, self.oracle, self.k = cfg, stride, oracle, k
-        self.seeds = torch.tensor(seeds, dtype=torch.int64)  # [E]
-        self.items: list[tuple[int, Tensor, SceneBatch, Tensor, Tensor]] = []
-        self.frames: list[dict[str, Tensor]] = []
+        super().__init__(cfg, stride, seeds)
+        self.oracle, self.k = oracle, k
 
-    def record(self, sim: Simulation, idx: Tensor, batch: SceneBatch) -> None:
-        if sim.t % self.stride:
-            return
-        order = torch.sort((~batch.mask).to(torch.int8), dim=1, stable=True).indices
-        width = int(batch.mask.sum(dim=1).max()) if batch.n_agents else 0
-        self.items.append((sim.t, idx, batch, order[:, :width], self.oracle.sample(batch, self.k)))
-
-    def finish(self, sim: Simulation) -> None:
-        horizon = self.cfg.future_steps
-        ego_x = torch.stack(sim.ego_history, dim=1)  # [E, P - 1 + steps + 1]
-        offset = self.cfg.past_steps - 1  # ego_history index of step 0
-        for t, idx, batch, order, samples in self.items:
-            keep = sim.steps_taken[idx] >= t + horizon
-            if not keep.any():
-                continue
-            sel = keep.nonzero().squeeze(1)
-            o = order[sel]
-            fut_x = ego_x[idx[sel], offset + t + 1: offset + t + 1 + horizon]
-            self.frames.append({
-                "ego": batch.ego[sel], "ego_past": batch.ego_past[sel],
-                "ego_future": torch.stack([fut_x, torch.full_like(fut_x, self.cfg.lane_center)], dim=-1),
-                "agents_past": _gather(batch.agents_past[sel], o),
-                "agents_future": _gather(sim.realised_futures(t)[idx][sel], o),
-                "mask": _gather(batch.mask[sel], o), "oracle": _gather(samples[sel], o),
-                "episode": self.seeds[idx[sel]],
-            })
+    def extras(self, batch: SceneBatch) -> dict[str, Tensor]:
+        return {"oracle": self.oracle.sample(batch, self.k)}
 
 
-def _gather(x: Tensor, order: Tensor) -> Tensor:
-    """``x [B, N, ...]`` -> ``[B, W, ...]``: the agent slots ``order [B, W]``."""
-    b, w = order.shape
-    return x.gather(1, order.view(b, w, *([1] * (x.dim() - 2))).expand(b, w, *x.shape[2:]))
-
-
-AGENT_KEYS = ("agents_past", "agents_future", "mask", "oracle")  # frame arrays with an agent axis
-
-
-def _pad_cat(frames: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-    """Concatenate frames, padding the agent axis: masked slots, positions copied from the first slot."""
-    n = max(f["mask"].shape[1] for f in frames)
-    out: dict[str, list[Tensor]] = {k: [] for k in frames[0]}
-    for f in frames:
-        for k, x in f.items():
-            pad = n - x.shape[1] if k in AGENT_KEYS else 0
-            if pad:
-                filler = torch.zeros_like(x[:, :1]) if k == "mask" else x[:, :1]  # every frame has an agent
-                x = torch.cat([x, filler.expand(-1, pad, *x.shape[2:])], dim=1)
-            out[k].append(x)
-    return {k: torch.cat(v) for k, v in out.items()}
+AGENT_KEYS = (*AGENT_FIELDS, "oracle")  # frame arrays with an agent axis
 
 
 def frames_key(cfg: ScenarioConfig, planner_spec: dict[str, Any], n_frames: int, seed: int,
@@ -278,7 +229,7 @@ def record_frames(cfg: ScenarioConfig, planner: Planner, n_frames: int, seed: in
                 have += int(has.sum())
         episodes += len(chunk)
         j += 1
-    arrays = _pad_cat(frames)
+    arrays = pad_cat(frames, AGENT_KEYS)
     order = torch.sort(arrays["episode"], stable=True).indices[:n_frames]  # by episode, then time
     arrays = {k: v[order] for k, v in arrays.items()}
     data = FrameDataset(**{k: arrays[k] for k in FIELDS}, road=road_spec(cfg))
