@@ -6,9 +6,13 @@ A rerun of a preset into a fresh store (e.g. the budget measurement of ``benchma
 gives cells with the same hashes as the original; this says whether they reproduced it:
 per common done cell, the episode rows (every column except ``planner_ms``, which is a
 timing) must be equal, and the datasets and checkpoints the cell wrote must have the same
-SHA-256. Prints one line per cell that differs (the columns and their largest difference)
-and a summary; the exit status is 0 when every common cell is identical, 1 otherwise, 2 when
-the stores have no done cell in common. Read-only on both stores.
+SHA-256 or, failing that, the same content: safetensors files with equal metadata and
+bitwise-equal tensors count as the same (the safetensors writer orders the metadata keys of
+its header differently from process to process, so equal checkpoints can hash differently).
+Files are looked up at their recorded path, else under the store's folder. Prints one line
+per cell that differs (the columns and their largest difference) and a summary; the exit
+status is 0 when every common cell is identical, 1 otherwise, 2 when the stores have no done
+cell in common. Read-only on both stores.
 """
 
 from __future__ import annotations
@@ -41,10 +45,34 @@ def episodes(con: sqlite3.Connection, cell: str) -> dict[int, tuple]:
     return {row[0]: row[1:] for row in con.execute(query, (cell,))}
 
 
-def artifacts(con: sqlite3.Connection, cell: str) -> dict[tuple[str, str], str]:
-    """(kind, file name) -> sha256; the directory differs between stores, the name does not."""
-    return {(kind, Path(path).name): sha for kind, path, sha in
+def artifacts(con: sqlite3.Connection, cell: str) -> dict[tuple[str, str], tuple[str, str]]:
+    """(kind, file name) -> (sha256, recorded path); the directory differs between stores, the name does not."""
+    return {(kind, Path(path).name): (sha, path) for kind, path, sha in
             con.execute("SELECT kind, path, sha256 FROM artifacts WHERE cell_hash = ?", (cell,))}
+
+
+def locate(recorded: str, store: str) -> Path | None:
+    """The artifact file: at its recorded path, else in the store's folder tree by name."""
+    if Path(recorded).is_file():
+        return Path(recorded)
+    found = sorted(Path(store).parent.rglob(Path(recorded).name))
+    return found[0] if found else None
+
+
+def same_content(first: Path | None, second: Path | None) -> bool:
+    """Two safetensors files with equal metadata and bitwise-equal tensors (False if either is missing)."""
+    if first is None or second is None or first.suffix != ".safetensors":
+        return False
+    import torch
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(first), "pt") as a, safe_open(str(second), "pt") as b:
+            if a.metadata() != b.metadata() or set(a.keys()) != set(b.keys()):
+                return False
+            return all(torch.equal(a.get_tensor(k), b.get_tensor(k)) for k in a.keys())
+    except Exception:  # noqa: BLE001 - an unreadable file is not the same content
+        return False
 
 
 def _equal(a: object, b: object) -> bool:
@@ -85,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     for cell in common:
         problems = differences(episodes(a, cell), episodes(b, cell))
         files_a, files_b = artifacts(a, cell), artifacts(b, cell)
-        changed = sorted(name for key, name in ((k, k[1]) for k in files_a.keys() & files_b.keys())
-                         if files_a[key] != files_b[key])
+        changed = sorted(key[1] for key in files_a.keys() & files_b.keys() if files_a[key][0] != files_b[key][0]
+                         and not same_content(locate(files_a[key][1], args.first),
+                                              locate(files_b[key][1], args.second)))
         if changed:
             problems.append("files differ: " + ", ".join(changed))
         if problems:

@@ -59,3 +59,25 @@ def test_no_common_cell_and_missing_store(tmp_path: Path) -> None:
     assert compare.main([str(a), str(b)]) == 2
     with pytest.raises(SystemExit, match="no result store"):
         compare.main([str(a), str(tmp_path / "missing.sqlite")])
+
+
+def _safetensors(path: Path, metadata_order: list[str]) -> bytes:
+    """A one-tensor safetensors file whose header lists the metadata keys in ``metadata_order``."""
+    import json
+    import struct
+
+    values = {"format_version": "1", "predictor": "r2p2"}
+    header = {"__metadata__": {k: values[k] for k in metadata_order},
+              "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)
+    return struct.pack("<Q", len(blob)) + blob + struct.pack("<2f", 1.0, 2.0)
+
+
+def test_checkpoints_equal_up_to_header_order_are_the_same(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The safetensors writer orders metadata keys per process: equal tensors and metadata still match."""
+    a = _store(tmp_path / "a", {"nll": [_row(0)]}, weights=_safetensors(tmp_path, ["format_version", "predictor"]))
+    b = _store(tmp_path / "b", {"nll": [_row(0)]}, weights=_safetensors(tmp_path, ["predictor", "format_version"]))
+    assert (tmp_path / "a" / "model.safetensors").read_bytes() != (tmp_path / "b" / "model.safetensors").read_bytes()
+    assert compare.main([str(a), str(b)]) == 0
+    assert "1 identical, 0 differ" in capsys.readouterr().out

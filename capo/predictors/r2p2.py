@@ -300,8 +300,13 @@ class R2P2Predictor(Predictor):
         assert logq is not None
         return samples, logq
 
-    def _rollout(self, batch: SceneBatch, k: int, with_log_prob: bool) -> tuple[Tensor, Tensor | None]:
-        """The autoregressive sampler: samples [B, N, K, T, 2] and, if asked, their log q [B, N, K]."""
+    def _rollout(self, batch: SceneBatch, k: int, with_log_prob: bool,
+                 step_wise: bool | None = None) -> tuple[Tensor, Tensor | None]:
+        """The autoregressive sampler: samples [B, N, K, T, 2] and, if asked, their log q [B, N, K].
+
+        ``step_wise``: the per-step features from :func:`step_features` (default: when autograd
+        is off) or from :func:`road_features` of a length-1 path (same values, bit for bit).
+        """
         b, n = batch.mask.shape
         index, h0, prev, origin = self._encode(batch)
         dtype = h0.dtype
@@ -319,7 +324,7 @@ class R2P2Predictor(Predictor):
         # Without autograd the one-step features skip road_features' concatenation and difference
         # (same values, bit for bit). Under autograd the graph of road_features is kept: the other
         # graph sums the gradient into S_{t-2} in another order, which changes training by rounding.
-        fast = not torch.is_grad_enabled()
+        fast = not torch.is_grad_enabled() if step_wise is None else step_wise
         steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
         for t in range(self.horizon):
             if fast:
