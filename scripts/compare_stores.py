@@ -18,6 +18,7 @@ cell in common. Read-only on both stores.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sqlite3
 import sys
@@ -51,12 +52,20 @@ def artifacts(con: sqlite3.Connection, cell: str) -> dict[tuple[str, str], tuple
             con.execute("SELECT kind, path, sha256 FROM artifacts WHERE cell_hash = ?", (cell,))}
 
 
+@functools.cache
+def _files_under(folder: Path) -> dict[str, Path]:
+    """File name -> path of every file in ``folder``'s tree (the first in sorted order), listed once."""
+    index: dict[str, Path] = {}
+    for path in sorted(folder.rglob("*")):
+        index.setdefault(path.name, path)
+    return index
+
+
 def locate(recorded: str, store: str) -> Path | None:
     """The artifact file: at its recorded path, else in the store's folder tree by name."""
     if Path(recorded).is_file():
         return Path(recorded)
-    found = sorted(Path(store).parent.rglob(Path(recorded).name))
-    return found[0] if found else None
+    return _files_under(Path(store).resolve().parent).get(Path(recorded).name)
 
 
 def same_content(first: Path | None, second: Path | None) -> bool:

@@ -61,7 +61,7 @@ def test_no_common_cell_and_missing_store(tmp_path: Path) -> None:
         compare.main([str(a), str(tmp_path / "missing.sqlite")])
 
 
-def _safetensors(path: Path, metadata_order: list[str]) -> bytes:
+def _safetensors(metadata_order: list[str]) -> bytes:
     """A one-tensor safetensors file whose header lists the metadata keys in ``metadata_order``."""
     import json
     import struct
@@ -76,8 +76,8 @@ def _safetensors(path: Path, metadata_order: list[str]) -> bytes:
 
 def test_checkpoints_equal_up_to_header_order_are_the_same(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The safetensors writer orders metadata keys per process: equal tensors and metadata still match."""
-    a = _store(tmp_path / "a", {"nll": [_row(0)]}, weights=_safetensors(tmp_path, ["format_version", "predictor"]))
-    b = _store(tmp_path / "b", {"nll": [_row(0)]}, weights=_safetensors(tmp_path, ["predictor", "format_version"]))
+    a = _store(tmp_path / "a", {"nll": [_row(0)]}, weights=_safetensors(["format_version", "predictor"]))
+    b = _store(tmp_path / "b", {"nll": [_row(0)]}, weights=_safetensors(["predictor", "format_version"]))
     assert (tmp_path / "a" / "model.safetensors").read_bytes() != (tmp_path / "b" / "model.safetensors").read_bytes()
     assert compare.main([str(a), str(b)]) == 0
     assert "1 identical, 0 differ" in capsys.readouterr().out

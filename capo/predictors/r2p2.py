@@ -324,10 +324,11 @@ class R2P2Predictor(Predictor):
         # Without autograd the one-step features skip road_features' concatenation and difference
         # (same values, bit for bit). Under autograd the graph of road_features is kept: the other
         # graph sums the gradient into S_{t-2} in another order, which changes training by rounding.
-        fast = not torch.is_grad_enabled() if step_wise is None else step_wise
+        if step_wise is None:
+            step_wise = not torch.is_grad_enabled()
         steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
         for t in range(self.horizon):
-            if fast:
+            if step_wise:
                 feats = step_features(prev1, prev2, origin_k, dt=self.dt, geometry=self.geometry,
                                       position_scale=c.position_scale, velocity_scale=c.velocity_scale)
             else:
