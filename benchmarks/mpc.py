@@ -6,8 +6,9 @@ Both solve the same QP (the planner's docstring) with OSQP. Opti gets the proble
 independently here (states kept with dynamics constraints, the planner's default form) and is
 re-solved with ``set_value`` per instance: once with our first-pass OSQP settings (one pass, no
 refinement: fast but inaccurate) and once with settings that reach our accuracy in one pass.
-Printed: ms per solve (ours, OSQP's own run time inside ours, Opti), ratios, the largest
-first-control difference to Opti, and ADMM iterations per solve.
+Printed: ms per solve (ours, ours through osqp's Python wrapper instead of its extension
+object, OSQP's own run time inside ours, Opti), ratios, the largest first-control difference
+to Opti, and ADMM iterations per solve.
 """
 
 from __future__ import annotations
@@ -89,9 +90,15 @@ def main() -> None:
     horizon = inp.futures.shape[3]
     scenes = [inp.index(slice(i, i + 1)) for i in range(args.n)]
 
-    def ours(planner: MPCPlanner, batched: bool) -> tuple[np.ndarray, float, float, float]:
-        """Best of ``--repeat`` passes: controls, wall s, OSQP s and iterations per solve of that pass."""
+    def ours(planner: MPCPlanner, batched: bool, wrapper: bool = False) -> tuple[np.ndarray, float, float, float]:
+        """Best of ``--repeat`` passes: controls, wall s, OSQP s and iterations per solve of that pass.
+
+        ``wrapper``: call OSQP through its Python wrapper (``osqp.OSQP``'s public methods) instead
+        of the extension object it wraps (the planner's default; same solver, same iterates).
+        """
         planner.plan(scenes[0])  # build the QP outside the timing
+        if wrapper:
+            planner.qp(horizon, road.dt, road.speed_limit)._ext = None
         best = (np.inf, 0.0, 0.0)
         for _ in range(args.repeat):
             planner.reset_stats()
@@ -104,13 +111,20 @@ def main() -> None:
         return (u, *best)
 
     rows = []  # (label, wall, OSQP, iterations, fallbacks) per solve
-    for label, kw in (("ours (sparse, default), batched plan()", {}), ("ours, condensed form", {"condensed": True})):
-        planner = MPCPlanner(**kw)
-        u, t, t_o, it = ours(planner, batched=True)
+    # memo_rows=0: every pass solves every scene (the memo would answer the repeats)
+    variants = (("ours (sparse, default), batched plan()", {}, False),
+                ("ours, through osqp's Python wrapper", {}, True),
+                ("ours, condensed form", {"condensed": True}, False))
+    for label, kw, wrapper in variants:
+        planner = MPCPlanner(memo_rows=0, **kw)
+        u, t, t_o, it = ours(planner, batched=True, wrapper=wrapper)
         rows.append((label, t, t_o, it, planner.stats().internal_fallbacks))
-        if not kw:
+        if not kw and not wrapper:
             u_ours, t_ours, t_osqp = u, t, t_o
-            t_one = ours(MPCPlanner(), batched=False)[1]
+            t_one = ours(MPCPlanner(memo_rows=0), batched=False)[1]
+        if wrapper:
+            assert np.array_equal(u, u_ours), "the wrapper path must give the same controls"
+            t_wrapper = t
 
     c = MPCConfig()
     params = MPCPlanner().parameters(inp)
@@ -149,6 +163,7 @@ def main() -> None:
     for label, t, diff, failed in opti_rows:
         print(f"  {label:44s} {t * ms:7.3f}   max |a0 ours - a0 Opti| {diff:.1e}, not solved {failed}")
     print(f"ratio ours / OSQP-internal             {t_ours / t_osqp:5.2f}   (goal <= 2)")
+    print(f"ratio wrapper path / ours              {t_wrapper / t_ours:5.2f}   (same controls, bit for bit)")
     for label, t, _, _ in opti_rows:
         print(f"ratio {label + ' / ours':44s} {t / t_ours:5.2f}   (goal >= 5)")
 

@@ -135,7 +135,8 @@ class _QP:
             raise AssertionError("the MPC problem is not a QP with constant P and A")
         zero = ca.DM.zeros(x.shape[0])
         g0 = ca.substitute(g, x, zero)
-        self.qlu = ca.Function("qlu", [p], [ca.substitute(grad, x, zero), lo - g0, hi - g0])
+        # dense outputs: vectors() evaluates into numpy buffers of every entry
+        self.qlu = ca.Function("qlu", [p], [ca.densify(z) for z in (ca.substitute(grad, x, zero), lo - g0, hi - g0)])
         # d(q, l, u) / d(D'_1..D'_H): constant, as D' enters the stop bounds additively. Kept as
         # (entries that depend on D', their Jacobian rows [r, H]) for each of q, l, u.
         jacs = [ca.jacobian(z, d) for z in self.qlu(p)]
@@ -149,7 +150,7 @@ class _QP:
         self._p_full = sparse.csc_matrix(hess_dm.sparse())  # both triangles, for the KKT system
         self._a_rows = self.A.tocsr()
         self.n, self.m, self.n_param = self.A.shape[1], self.A.shape[0], p.shape[0]
-        self._maps: dict[int, Any] = {}
+        self._evaluators: dict[int, tuple[Any, Any]] = {}  # batch size -> CasADi (buffer, evaluate)
         q0, l0, u0 = (np.asarray(z).ravel() for z in self.qlu(ca.DM.zeros(p.shape[0])))
         self.solver = osqp.OSQP()
         self.solver.setup(
@@ -161,6 +162,14 @@ class _QP:
             verbose=False,
         )  # fmt: skip
         self.solved = int(osqp.SolverStatus.OSQP_SOLVED)
+        # The wrapper's solve / update / update_settings spend ~20-30 us a call building result
+        # namespaces and re-reading constants (~8 % of an MPC closed-loop evaluation); its extension
+        # object answers the same calls on the same C solver, so iterates are bit-identical. Used
+        # when this osqp exposes it (1.x), else the public API.
+        ext = getattr(self.solver, "_solver", None)
+        needed = ("solve", "update_data_vec", "update_settings", "info", "solution")
+        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+        self._infty = float(self.solver.constant("OSQP_INFTY"))
         self._x0, self._y0 = np.zeros(self.n), np.zeros(self.m)
         # tolerances of the continued passes when polishing fails: sqrt(10) apart, down to eps_refine
         start = max(c.eps_abs, c.eps_rel)
@@ -168,16 +177,26 @@ class _QP:
         self.ladder = [max(start * 10 ** (-0.5 * (i + 1)), c.eps_refine) for i in range(steps)]
 
     def vectors(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]``: one CasADi call for the batch."""
+        """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]``: one CasADi call for the batch.
+
+        Evaluated into numpy buffers (``Function.buffer``): no DM is built for the arguments or
+        the results (CasADi's column-major ``[k, B]`` is the row-major ``[B, k]`` returned here).
+        """
         b = params.shape[0]
-        f = self._maps.get(b)
-        if f is None:
-            f = self.qlu if b == 1 else self.qlu.map(b)
-            if len(self._maps) < 16:
-                self._maps[b] = f
-        out = f(params.T)
+        evaluator = self._evaluators.get(b)
+        if evaluator is None:
+            evaluator = (self.qlu if b == 1 else self.qlu.map(b)).buffer()
+            if len(self._evaluators) < 16:
+                self._evaluators[b] = evaluator
+        buffer, evaluate = evaluator
+        arg = np.ascontiguousarray(params, dtype=np.float64)
         # C-contiguous rows: OSQP's bindings read the raw buffer of what they are given
-        return tuple(np.ascontiguousarray(np.asarray(z).T) for z in out)  # type: ignore[return-value]
+        out = (np.empty((b, self.n)), np.empty((b, self.m)), np.empty((b, self.m)))
+        buffer.set_arg(0, memoryview(arg))
+        for i, z in enumerate(out):
+            buffer.set_res(i, memoryview(z))
+        evaluate()
+        return out
 
     def sensitivity(
         self, x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray
@@ -224,6 +243,52 @@ class _QP:
     def reset(self) -> None:
         """Next solve starts from x = 0, y = 0."""
         self.solver.warm_start(x=self._x0, y=self._y0)
+
+    def set_vectors(self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """The next solve's ``q [n]``, ``l, u [m]`` (bounds clipped to OSQP's infinity, as ``OSQP.update`` does)."""
+        if self._ext is None:
+            self.solver.update(q=q, l=lo, u=hi)
+            return
+        lo, hi = np.maximum(lo, -self._infty), np.minimum(hi, self._infty)
+        if self._ext.update_data_vec(q=q, l=lo, u=hi) != 0:
+            raise RuntimeError("OSQP rejected the new problem data")
+
+    def set_tolerance(self, eps_abs: float, eps_rel: float) -> None:
+        """ADMM tolerances of the next solves."""
+        if self._ext is None:
+            self.solver.update_settings(eps_abs=eps_abs, eps_rel=eps_rel)
+            return
+        settings = self.solver.settings
+        settings.eps_abs, settings.eps_rel = eps_abs, eps_rel
+        if self._ext.update_settings(settings) != 0:
+            raise RuntimeError("OSQP rejected the new tolerances")
+
+    def run(self) -> _Result:
+        """One OSQP solve from the current iterate."""
+        if self._ext is None:
+            res = self.solver.solve(raise_error=False)
+            info, x, y = res.info, res.x, res.y
+        else:
+            self._ext.solve()
+            info, solution = self._ext.info, self._ext.solution
+            x, y = solution.x, solution.y  # copies (the extension returns owned arrays)
+        return _Result(x=x, y=y, status=int(info.status_val), polish_status=int(info.status_polish),
+                       prim_res=float(info.prim_res), dual_res=float(info.dual_res),
+                       run_time=float(info.run_time), iterations=int(info.iter))
+
+
+@dataclass(frozen=True)
+class _Result:
+    """What the MPC reads of one OSQP solve."""
+
+    x: np.ndarray  # [n] primal solution
+    y: np.ndarray  # [m] multipliers
+    status: int  # OSQP status_val
+    polish_status: int  # 1: polishing succeeded
+    prim_res: float
+    dual_res: float
+    run_time: float  # [s]
+    iterations: int
 
 
 class MPCPlanner(Planner):
@@ -425,7 +490,7 @@ class MPCPlanner(Planner):
             nk_src[:, t - 1] = step_arg[rows, best_t]
         return nk_src, t_src
 
-    def _bound_sensitivity(self, qp: _QP, res: Any, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    def _bound_sensitivity(self, qp: _QP, res: _Result, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
         """``d a_0 / d D'_1..D'_H`` ``[H]`` at the solution ``res``, ``None`` when it fails."""
         try:
             x, y = np.array(res.x, dtype=np.float64), np.array(res.y, dtype=np.float64)
@@ -436,39 +501,39 @@ class MPCPlanner(Planner):
             return None
         return d_bound if np.isfinite(d_bound).all() else None
 
-    def _solve(self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, Any]:
+    def _solve(self, qp: _QP, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, _Result | None]:
         """One scene: (first control, OSQP result); a failed solve gives ``(a_min, None)``."""
         c = self.config
         self.record(solves=1)
         try:
             if not c.warm_start:
                 qp.reset()
-            qp.solver.update(q=q, l=lo, u=hi)
+            qp.set_vectors(q, lo, hi)
             res = self._pass(qp)
-            if c.polish and int(res.info.status_val) == qp.solved and not self._polished(res):
+            if c.polish and res.status == qp.solved and not self._polished(res):
                 try:  # continue from the iterate with tighter tolerances, polishing after each pass
                     for eps in qp.ladder:
-                        qp.solver.update_settings(eps_abs=eps, eps_rel=eps)
+                        qp.set_tolerance(eps, eps)
                         res = self._pass(qp)
-                        if int(res.info.status_val) != qp.solved or self._polished(res):
+                        if res.status != qp.solved or self._polished(res):
                             break
                 finally:
-                    qp.solver.update_settings(eps_abs=c.eps_abs, eps_rel=c.eps_rel)
+                    qp.set_tolerance(c.eps_abs, c.eps_rel)
             a0 = float(res.x[0])
-            if int(res.info.status_val) == qp.solved and math.isfinite(a0):
+            if res.status == qp.solved and math.isfinite(a0):
                 return min(max(a0, c.a_min), c.a_max), res
         except Exception:  # noqa: BLE001 - a solver error is a failed solve, never an exception
             pass
         qp.reset()  # a failed iterate must not seed the next scene
         return c.a_min, None
 
-    def _pass(self, qp: _QP) -> Any:
-        res = qp.solver.solve(raise_error=False)
-        self.record(solver_s=float(res.info.run_time), iterations=int(res.info.iter))
+    def _pass(self, qp: _QP) -> _Result:
+        res = qp.run()
+        self.record(solver_s=res.run_time, iterations=res.iterations)
         return res
 
-    def _polished(self, res: Any) -> bool:
+    def _polished(self, res: _Result) -> bool:
         # OSQP calls polishing successful when it beats the ADMM residuals, which at a loose
         # tolerance a wrong active set can do; a right one leaves residuals at round-off.
         tol = self.config.polish_tol
-        return int(res.info.status_polish) == 1 and res.info.prim_res <= tol and res.info.dual_res <= tol
+        return res.polish_status == 1 and res.prim_res <= tol and res.dual_res <= tol

@@ -241,6 +241,32 @@ def test_batch_equals_scenes_alone_and_warm_start_is_harmless() -> None:
     torch.testing.assert_close(cold.plan(cat(scenes)), alone, atol=1e-5, rtol=0)
 
 
+def test_osqp_extension_path_is_the_public_api_bit_for_bit() -> None:
+    """The direct calls on OSQP's extension object give the wrapper's controls, gradients and iterations."""
+    rng = np.random.default_rng(5)
+    batch = cat([random_scene(rng) for _ in range(40)])
+    direct, public = MPCPlanner(memo_rows=0), MPCPlanner(memo_rows=0)
+    assert direct.qp(30, ROAD.dt, ROAD.speed_limit)._ext is not None  # osqp 1.x: the fast path is taken
+    public.qp(30, ROAD.dt, ROAD.speed_limit)._ext = None
+    for _ in range(2):  # the second pass starts warm from the first's last solution
+        assert torch.equal(direct.plan(batch), public.plan(batch))
+    assert torch.equal(direct.control_gradient(batch), public.control_gradient(batch))
+    fast, slow = direct.stats(), public.stats()
+    assert fast.iterations == slow.iterations > 0 and fast.solves == slow.solves
+
+
+def test_qp_vectors_from_buffers_equal_casadis_own_evaluation() -> None:
+    rng = np.random.default_rng(8)
+    planner = MPCPlanner()
+    qp = planner.qp(30, ROAD.dt, ROAD.speed_limit)
+    params = planner.parameters(cat([random_scene(rng) for _ in range(12)]))
+    params[::3, 1] = 25.0  # a_prev out of bounds: the clip inside the function
+    for b in (1, 12, 1):  # a batch size again: its cached evaluator
+        expected = [np.asarray(z).T for z in (qp.qlu if b == 1 else qp.qlu.map(b))(params[:b].T)]
+        got = qp.vectors(params[:b])
+        assert all(g.flags.c_contiguous and np.array_equal(g, e) for g, e in zip(got, expected))
+
+
 def test_horizons_out_of_bounds_history_no_agents_and_dtype() -> None:
     planner = MPCPlanner()
     outs = [planner.plan(static_agent(25.0, 12.0, t=t)) for t in (30, 12, 30)]
