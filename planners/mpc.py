@@ -21,6 +21,7 @@ from .base import NO_CONFLICT, Planner, PlannerInput, PlannerStats, conflict_gap
 
 OSQP_INF = 1.0e30  # OSQP treats bounds at or beyond this as infinite
 KKT_REG = 1.0e-9  # [-] dual regularisation of the active-set KKT factorisation (then refined away)
+VECTOR_CHUNKS = (1, 8, 64)  # [rows] map sizes of the CasADi evaluation of the QP vectors (see _QP.vectors)
 KKT_ACTIVE_TOL = 1.0e-6  # [-] a row with a multiplier counts as active within this (relative) distance
 
 
@@ -150,7 +151,7 @@ class _QP:
         self._p_full = sparse.csc_matrix(hess_dm.sparse())  # both triangles, for the KKT system
         self._a_rows = self.A.tocsr()
         self.n, self.m, self.n_param = self.A.shape[1], self.A.shape[0], p.shape[0]
-        self._evaluators: dict[int, tuple[Any, Any]] = {}  # batch size -> CasADi (buffer, evaluate)
+        self._evaluators: dict[int, tuple[Any, ...]] = {}  # map size -> (args, results, evaluate, buffer)
         q0, l0, u0 = (np.asarray(z).ravel() for z in self.qlu(ca.DM.zeros(p.shape[0])))
         self.solver = osqp.OSQP()
         self.solver.setup(
@@ -177,26 +178,38 @@ class _QP:
         self.ladder = [max(start * 10 ** (-0.5 * (i + 1)), c.eps_refine) for i in range(steps)]
 
     def vectors(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]``: one CasADi call for the batch.
+        """``params [B, n_param]`` -> ``q [B, n]``, ``l, u [B, m]`` (C-contiguous rows, as OSQP reads them).
 
-        Evaluated into numpy buffers (``Function.buffer``): no DM is built for the arguments or
-        the results (CasADi's column-major ``[k, B]`` is the row-major ``[B, k]`` returned here).
+        CasADi evaluates chunks of ``VECTOR_CHUNKS`` rows (the last one padded) straight into numpy
+        buffers (``Function.buffer``): no DM is built, and the few map sizes are built once (a map
+        per batch size, which closed loop changes every step, costs more than the padding).
         """
-        b = params.shape[0]
-        evaluator = self._evaluators.get(b)
-        if evaluator is None:
-            evaluator = (self.qlu if b == 1 else self.qlu.map(b)).buffer()
-            if len(self._evaluators) < 16:
-                self._evaluators[b] = evaluator
-        buffer, evaluate = evaluator
-        arg = np.ascontiguousarray(params, dtype=np.float64)
-        # C-contiguous rows: OSQP's bindings read the raw buffer of what they are given
+        b, largest = params.shape[0], VECTOR_CHUNKS[-1]
         out = (np.empty((b, self.n)), np.empty((b, self.m)), np.empty((b, self.m)))
-        buffer.set_arg(0, memoryview(arg))
-        for i, z in enumerate(out):
-            buffer.set_res(i, memoryview(z))
-        evaluate()
+        for start in range(0, b, largest):
+            rows = params[start : start + largest]
+            r = rows.shape[0]
+            args, results, evaluate = self._evaluator(next(size for size in VECTOR_CHUNKS if size >= r))
+            args[:r] = rows
+            args[r:] = rows[0]  # padding: any valid row, its outputs are dropped
+            evaluate()
+            for z, res in zip(out, results):
+                z[start : start + r] = res[:r]
         return out
+
+    def _evaluator(self, size: int) -> tuple[np.ndarray, tuple[np.ndarray, ...], Any]:
+        """(argument buffer ``[size, n_param]``, result buffers ``[size, n | m]``, evaluate) of one map size."""
+        evaluator = self._evaluators.get(size)
+        if evaluator is None:
+            # CasADi's column-major [k, size] is the row-major [size, k] of these arrays
+            buffer, evaluate = (self.qlu if size == 1 else self.qlu.map(size)).buffer()
+            args = np.zeros((size, self.n_param))
+            results = (np.zeros((size, self.n)), np.zeros((size, self.m)), np.zeros((size, self.m)))
+            buffer.set_arg(0, memoryview(args))
+            for i, z in enumerate(results):
+                buffer.set_res(i, memoryview(z))
+            evaluator = self._evaluators[size] = (args, results, evaluate, buffer)  # the buffer lives on
+        return evaluator[:3]
 
     def sensitivity(
         self, x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray

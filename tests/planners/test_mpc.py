@@ -259,12 +259,14 @@ def test_qp_vectors_from_buffers_equal_casadis_own_evaluation() -> None:
     rng = np.random.default_rng(8)
     planner = MPCPlanner()
     qp = planner.qp(30, ROAD.dt, ROAD.speed_limit)
-    params = planner.parameters(cat([random_scene(rng) for _ in range(12)]))
+    params = planner.parameters(cat([random_scene(rng) for _ in range(150)]))
     params[::3, 1] = 25.0  # a_prev out of bounds: the clip inside the function
-    for b in (1, 12, 1):  # a batch size again: its cached evaluator
-        expected = [np.asarray(z).T for z in (qp.qlu if b == 1 else qp.qlu.map(b))(params[:b].T)]
+    expected = [[np.asarray(z).ravel() for z in qp.qlu(row)] for row in params]  # one row at a time
+    for b in (1, 5, 8, 9, 64, 150, 5):  # whole, padded and several chunks; a size again
         got = qp.vectors(params[:b])
-        assert all(g.flags.c_contiguous and np.array_equal(g, e) for g, e in zip(got, expected))
+        for which, g in enumerate(got):
+            assert g.flags.c_contiguous and g.shape[0] == b
+            assert np.array_equal(g, np.stack([e[which] for e in expected[:b]]))
 
 
 def test_horizons_out_of_bounds_history_no_agents_and_dtype() -> None:
