@@ -164,7 +164,7 @@ class _QP:
         )  # fmt: skip
         self.solved = int(osqp.SolverStatus.OSQP_SOLVED)
         # The wrapper's solve / update / update_settings spend ~20-30 us a call building result
-        # namespaces and re-reading constants (~8 % of an MPC closed-loop evaluation); its extension
+        # namespaces and re-reading constants (5 % of a solve, BENCHMARKS.md); its extension
         # object answers the same calls on the same C solver, so iterates are bit-identical. Used
         # when this osqp exposes it (1.x), else the public API.
         ext = getattr(self.solver, "_solver", None)
