@@ -21,8 +21,8 @@ from .base import NO_CONFLICT, Planner, PlannerInput, PlannerStats, conflict_gap
 
 OSQP_INF = 1.0e30  # OSQP treats bounds at or beyond this as infinite
 KKT_REG = 1.0e-9  # [-] dual regularisation of the active-set KKT factorisation (then refined away)
-VECTOR_CHUNKS = (1, 8, 64)  # [rows] map sizes of the CasADi evaluation of the QP vectors (see _QP.vectors)
 KKT_ACTIVE_TOL = 1.0e-6  # [-] a row with a multiplier counts as active within this (relative) distance
+VECTOR_CHUNKS = (1, 8, 64)  # [rows] map sizes of the CasADi evaluation of the QP vectors (see _QP.vectors)
 
 
 @dataclass(frozen=True)
