@@ -143,7 +143,7 @@ class Recorder(Protocol):
 
 def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, seeds: Sequence[int], k: int,
                  on_episode_done: Callable[[int], None] | None = None,
-                 recorder: Recorder | None = None) -> list[dict[str, Any]]:
+                 recorder: Recorder | None = None, control_error_every: int = 1) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
     Row keys: :func:`capo.metrics.episode_fields` (``episode_seed, outcome, steps,
@@ -153,12 +153,20 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     produced the applied control (not the counterfactual calls of the control
     error); all active episodes share one batched call, whose time is divided evenly
     among them.
+
+    ``control_error_every``: the control error is scored on the steps ``t`` with
+    ``t % control_error_every == 0`` only (1: every step). It costs a second planner call per
+    scored step; a subsample is an unbiased estimate of the episode's mean over steps, and
+    the driving is unchanged (for a planner without state between calls; the MPC's warm start
+    then chains fewer solves, so its controls differ at round-off).
     """
     sim = cfg.simulation(seeds)
     road = road_spec(cfg)
     episode_keys = torch.as_tensor(list(seeds), dtype=torch.int64)  # [E] keys of the prediction noise
     n, horizon, dt = len(seeds), cfg.future_steps, cfg.dt
     acc = _Accumulator(n)
+    if control_error_every < 1:
+        raise ValueError(f"control_error_every must be >= 1 step, got {control_error_every}")
     bounds, brake = (cfg.accel_min, cfg.accel_max), cfg.accel_min
     pending: deque[_Pending] = deque()
     prev_a = torch.zeros(n)
@@ -166,7 +174,8 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     def flush(ready_before: int) -> None:
         while pending and pending[0].t + horizon <= ready_before:
             item = pending.popleft()
-            _score(item, sim.realised_futures(item.t)[item.idx], planner, bounds, brake, acc)
+            _score(item, sim.realised_futures(item.t)[item.idx], planner, bounds, brake, acc,
+                   control=item.t % control_error_every == 0)
 
     while sim.active.any():
         idx = sim.active.nonzero().squeeze(1)
@@ -216,8 +225,8 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
 
 
 def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[float, float], brake: float,
-           acc: _Accumulator) -> None:
-    """ADE/FDE of the predictions of one step and the control error against the realised futures."""
+           acc: _Accumulator, control: bool = True) -> None:
+    """ADE/FDE of the predictions of one step and (``control``) the control error against the realised futures."""
     inp, mask = item.inp, item.inp.mask
     err = (inp.futures - realised[:, :, None]).norm(dim=-1)  # [A, N, K, T]
     per_agent_ade = err.mean(dim=(2, 3))
@@ -230,6 +239,8 @@ def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[flo
     acc.ade[item.idx] += torch.where(has, ade, 0.0).double()
     acc.fde[item.idx] += torch.where(has, fde, 0.0).double()
     acc.pred_steps[item.idx] += has.double()
+    if not control:
+        return
     true_inp = PlannerInput(ego=inp.ego, agents=inp.agents, futures=realised[:, :, None], mask=mask, road=inp.road)
     u_true = safe_plan(planner, true_inp, bounds, brake).control
     acc.control_error[item.idx] += (item.control - u_true).abs().double()

@@ -233,13 +233,15 @@ PROTOCOL_FIELDS: tuple[tuple[str, str], ...] = (
     ("start", "Start"),
     ("selection", "Selection rule"),
     ("k_train", "K at training"),
+    ("weight_refresh", "Planner-derived weights (grad_*, cf_*)"),
     ("seeds", "Training seeds"),
     ("test_episodes", "Test episodes per cell"),
     ("test_seed", "Test episode seed"),
     ("k_test_learned", "K at test, learned models"),
     ("k_test_oracle", "K at test, oracle"),
+    ("control_error_every", "Control error scored on"),
 )
-_TRAIN_KEYS = ("budget", "batch_size", "lr", "start", "selection", "k_train", "seeds")
+_TRAIN_KEYS = ("budget", "batch_size", "lr", "start", "selection", "k_train", "weight_refresh", "seeds")
 _SELECTION = {"auto": "the best held-out state, on the control error for objectives whose metric is the control "
                       "error, else on the NLL",
               "objective": "the best held-out state on the objective's metric",
@@ -283,6 +285,15 @@ def _selection(train: Mapping[str, Any]) -> str:
     return text + (f"; {100 * float(holdout):g}% held out" if holdout is not None else "")
 
 
+def _weight_refresh(train: Mapping[str, Any]) -> str:
+    refresh = int(train.get("weight_refresh", 1))  # absent: stores before the option, every batch
+    if refresh == 1:
+        return "recomputed every batch"
+    if refresh == 0:
+        return "computed in the first pass, reused after"
+    return f"recomputed every {refresh} passes, reused between"
+
+
 def cell_protocol(config: Mapping[str, Any]) -> dict[str, str]:
     """One cell config's protocol values as text (:data:`PROTOCOL_FIELDS` keys).
 
@@ -298,13 +309,16 @@ def cell_protocol(config: Mapping[str, Any]) -> dict[str, str]:
             k_train = "the objective's default" if train["k"] is None else str(train["k"])
         out.update(budget=_budget(train), batch_size=str(train.get("batch_size", "not recorded")),
                    lr=f"{train['lr']:g}" if "lr" in train else "not recorded", start=_start(train),
-                   selection=_selection(train), k_train=k_train, seeds=str(config.get("seed", "not recorded")))
+                   selection=_selection(train), k_train=k_train, weight_refresh=_weight_refresh(train),
+                   seeds=str(config.get("seed", "not recorded")))
     ev = config.get("eval")
     if isinstance(ev, Mapping):
         for key, name in (("test_episodes", "episodes"), ("test_seed", "seed"), ("k_test_learned", "k_learned"),
                           ("k_test_oracle", "k_oracle")):
             if name in ev:
                 out[key] = str(ev[name])
+        every = int(ev.get("control_error_every", 1))  # absent: stores before the option, every step
+        out["control_error_every"] = "every step" if every == 1 else f"one step in {every} (t % {every} == 0)"
     return out
 
 

@@ -41,11 +41,12 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.data import FrameDataset
-from capo.objectives.base import Objective, epoch_weight_terms
+from capo.objectives.base import Objective, RawWeights, epoch_weight_terms
 
 _HELDOUT_SEED_OFFSET = 7919  # the held-out RNG stream differs from the training one
 _AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "ego_nll", "unique_frac",
-             "w_ess", "w_all_zero", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n")
+             "w_ess", "w_all_zero", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n", "weights_reused")
+_OF_PLANNER_CALLS = ("unique_frac",)  # averaged over the batches that called the planner (absent when reused)
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,11 @@ class TrainConfig:
     hidden: int = 64  # width of the predictor built for training (capo.grid.cells)
     init: Literal["scratch", "pretrained"] = "scratch"  # grid arms start from init or a shared NLL pretraining
     pretrain_steps: int = 0  # [optimisation steps] of that NLL pretraining, once per (planner, seed, model)
+    # [passes] planner-derived weights (grad_*, cf_*) of a frame are computed when it is drawn in a pass
+    # whose index is a multiple of this, and reused from a per-frame cache in the passes between;
+    # 1 = recomputed every batch (exact, the paper); 0 = computed in the first pass only. An
+    # approximation that saves planner calls (WeightCache); held-out frames follow the same rule.
+    weight_refresh: int = 1
 
     def __post_init__(self) -> None:
         checks = [("epochs", self.epochs >= 0, ">= 0"), ("steps", self.steps >= 0, ">= 0"),
@@ -85,6 +91,7 @@ class TrainConfig:
                   ("select_on", self.select_on in ("auto", "objective", "nll", "last"),
                    "'auto', 'objective', 'nll' or 'last'"),
                   ("init", self.init in ("scratch", "pretrained"), "'scratch' or 'pretrained'"),
+                  ("weight_refresh", self.weight_refresh >= 0, ">= 0 (passes; 1 = every batch, 0 = first pass only)"),
                   ("pretrain_steps", self.pretrain_steps >= 0 and (self.init == "scratch" or self.pretrain_steps > 0),
                    ">= 1 with init='pretrained'")]
         for name, ok, rule in checks:
@@ -95,7 +102,11 @@ class TrainConfig:
         """The budget, start and selection rule in words (for reports)."""
         budget = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
         start = f"from a {self.pretrain_steps}-step NLL pretraining" if self.init == "pretrained" else "from scratch"
-        return f"{budget} of batch {self.batch_size}, lr {self.lr:g}, {start}, selection: {self.select_on}"
+        text = f"{budget} of batch {self.batch_size}, lr {self.lr:g}, {start}, selection: {self.select_on}"
+        if self.weight_refresh != 1:
+            when = "in the first pass only" if self.weight_refresh == 0 else f"every {self.weight_refresh} passes"
+            text += f", planner-derived weights computed {when} and reused between"
+        return text
 
 
 @dataclass
@@ -121,12 +132,75 @@ def _determinism(enabled: bool) -> Iterator[None]:
 def trimmed(batch: SceneBatch) -> SceneBatch:
     """Drop the agent slots masked in every scene of the batch (padding carries no information
     for a predictor that respects the mask; it only costs samples and planner work)."""
+    return trimmed_slots(batch)[0]
+
+
+def trimmed_slots(batch: SceneBatch) -> tuple[SceneBatch, Tensor]:
+    """:func:`trimmed` and the kept slot indices ``[N']`` of the original batch."""
     keep = batch.mask.any(dim=0)
-    if bool(keep.all()):
-        return batch
     idx = keep.nonzero().squeeze(1)
+    if bool(keep.all()):
+        return batch, idx
     return replace(batch, agents_past=batch.agents_past[:, idx], mask=batch.mask[:, idx],
-                   agents_future=None if batch.agents_future is None else batch.agents_future[:, idx])
+                   agents_future=None if batch.agents_future is None else batch.agents_future[:, idx]), idx
+
+
+class WeightCache:
+    """Raw planner-derived weights per frame of one dataset and the pass each was computed in.
+
+    The rule of ``TrainConfig.weight_refresh`` (``R`` passes): a frame drawn in pass ``p`` reuses
+    its weights when they were computed in pass ``p - p % R`` or later (``R = 0``: in any pass),
+    else the batch is recomputed. Weights are constants of the weighted NLL, so reusing them
+    changes only which model state they were computed with (at most ``R`` passes old).
+    """
+
+    def __init__(self, frames: int, slots: int, refresh: int) -> None:
+        if refresh < 0:
+            raise ValueError(f"weight_refresh must be >= 0, got {refresh}")
+        self.refresh = refresh
+        self.w = torch.zeros(frames, slots, dtype=torch.float64)  # [frames, N] raw weights (NaN kept)
+        self.nan = torch.zeros(frames, dtype=torch.bool)  # the frame's batch saw non-finite inputs
+        self.computed = torch.full((frames,), -1, dtype=torch.int64)  # pass of the last computation; -1 never
+        self.hits = self.misses = 0
+
+    def _oldest_allowed(self, current_pass: int) -> int:
+        return 0 if self.refresh == 0 else current_pass - current_pass % self.refresh
+
+    def get(self, frames: Tensor, slots: Tensor, current_pass: int) -> RawWeights | None:
+        """Cached weights ``[B, N']`` of ``frames [B]`` at ``slots [N']``, or ``None`` when any is due."""
+        if bool((self.computed[frames] < self._oldest_allowed(current_pass)).any()):
+            self.misses += 1
+            return None
+        self.hits += 1
+        return RawWeights(self.w[frames][:, slots], nan=bool(self.nan[frames].any()))
+
+    def put(self, frames: Tensor, slots: Tensor, raw: RawWeights, current_pass: int) -> None:
+        """Store a batch's computed weights ``raw.w [B, N']`` (masked slots are never read back)."""
+        self.w[frames] = 0.0
+        self.w[frames[:, None], slots[None, :]] = raw.w.detach().to(torch.float64)
+        self.nan[frames] = raw.nan
+        self.computed[frames] = current_pass
+
+
+def _weighted_loss(objective: Objective, model: nn.Module, data: FrameDataset, idx: Tensor,
+                   cache: WeightCache | None, current_pass: int) -> tuple[Tensor, dict[str, float]]:
+    """``objective.loss`` of the frames ``idx`` of ``data``, reusing and filling ``cache`` when given."""
+    batch, slots = trimmed_slots(data.batch(idx))
+    if cache is None:
+        return objective.loss(model, batch)
+    cached = cache.get(idx, slots, current_pass)
+    loss, terms = objective.loss(model, batch, weights=cached)
+    if objective.last_weights is not None:
+        cache.put(idx, slots, objective.last_weights, current_pass)
+    terms["weights_reused"] = 0.0 if cached is None else 1.0
+    return loss, terms
+
+
+def weight_cache(objective: Objective, data: FrameDataset, refresh: int) -> WeightCache | None:
+    """A cache for ``data`` when ``refresh`` reuses weights and the objective has planner-derived ones."""
+    if refresh == 1 or not objective.caches_weights:
+        return None
+    return WeightCache(len(data), data.mask.shape[1], refresh)
 
 
 def _batches(n: int, size: int, generator: torch.Generator | None) -> Iterator[Tensor]:
@@ -136,9 +210,10 @@ def _batches(n: int, size: int, generator: torch.Generator | None) -> Iterator[T
 
 
 def evaluate(objective: Objective, model: nn.Module, data: FrameDataset, batch_size: int,
-             seed: int) -> dict[str, float]:
+             seed: int, cache: WeightCache | None = None, current_pass: int = 0) -> dict[str, float]:
     """Held-out scores: ``metric`` (the objective's ``metric_key``, frame-weighted mean), ``nll``
-    (mean over valid agents), ``planner_calls``. Runs without gradients on a forked RNG."""
+    (mean over valid agents), ``planner_calls``. Runs without gradients on a forked RNG; ``cache``
+    (of ``data``) reuses weights under its rule, ``current_pass`` being the training pass."""
     was_training = model.training
     model.eval()
     metric = nll = frames = agents = 0.0
@@ -146,9 +221,8 @@ def evaluate(objective: Objective, model: nn.Module, data: FrameDataset, batch_s
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for idx in _batches(len(data), batch_size, None):
-            batch = trimmed(data.batch(idx))
-            _, terms = objective.loss(model, batch)
-            n_valid = float(batch.mask.sum())
+            _, terms = _weighted_loss(objective, model, data, idx, cache, current_pass)
+            n_valid = float(data.mask[idx].sum())
             metric += terms[objective.metric_key] * len(idx)
             nll += terms["nll"] * n_valid
             frames += len(idx)
@@ -199,11 +273,14 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
         attempted = 0
         window = _Window(objective)
         batches = _endless_batches(len(train_set), cfg.batch_size, shuffle)
+        cache, held_cache = weight_cache(objective, train_set, cfg.weight_refresh), \
+            weight_cache(objective, held, cfg.weight_refresh)
         model.train()
         while attempted < budget:
             idx = next(batches)
             attempted += 1
-            loss, terms = objective.loss(model, trimmed(train_set.batch(idx)))
+            current_pass = (attempted - 1) // per_pass  # each pass is exactly per_pass batches
+            loss, terms = _weighted_loss(objective, model, train_set, idx, cache, current_pass)
             applied = torch.isfinite(loss) and loss.requires_grad
             if applied:
                 optimiser.zero_grad(set_to_none=True)
@@ -218,7 +295,7 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
                 continue
             wall = window.elapsed()
             held_start = time.perf_counter()
-            held_scores = evaluate(objective, model, held, cfg.batch_size, held_seed)
+            held_scores = evaluate(objective, model, held, cfg.batch_size, held_seed, held_cache, current_pass)
             model.train()
             means = window.means()
             row: dict[str, Any] = {"epoch": len(log) + 1, "step": attempted, **means, **epoch_weight_terms(means),
@@ -262,6 +339,7 @@ class _Window:
         self.calls = objective.stats["planner_calls"]
         self.start = time.perf_counter()
         self.sums: dict[str, float] = {}
+        self.planner_batches = 0  # batches that reported _OF_PLANNER_CALLS terms
         self.steps = self.skipped = 0
 
     def add(self, terms: dict[str, float] | None) -> None:
@@ -269,12 +347,14 @@ class _Window:
             self.skipped += 1
             return
         self.steps += 1
+        self.planner_batches += any(key in terms for key in _OF_PLANNER_CALLS)
         for key in _AVERAGED:
             if key in terms:
                 self.sums[key] = self.sums.get(key, 0.0) + terms[key]
 
     def means(self) -> dict[str, float]:
-        return {k: v / max(self.steps, 1) for k, v in self.sums.items()}
+        return {k: v / max(self.planner_batches if k in _OF_PLANNER_CALLS else self.steps, 1)
+                for k, v in self.sums.items()}
 
     def planner_calls(self) -> int:
         return int(self.objective.stats["planner_calls"] - self.calls)

@@ -46,7 +46,7 @@ def main() -> None:
             objective = build_objective(name, planner, smooth_directions=m)
             torch.manual_seed(args.seed + 1)  # grad_pred's samples: the same for every m
             start = time.perf_counter()
-            w = objective.raw_weights(model, batch)[batch.mask]
+            w = objective.sensitivities(model, batch)[batch.mask]
             weights[m] = w
             print(f"{name} directions={m or 'all'}: {time.perf_counter() - start:.2f} s, "
                   f"zero {float((w == 0).double().mean()):.3f}, mean {float(w.mean()):.3f}")

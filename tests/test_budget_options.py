@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -71,9 +72,9 @@ def test_heldout_frames_caps_the_scored_frames(monkeypatch: pytest.MonkeyPatch) 
     seen: list[int] = []
     real = train_module.evaluate
 
-    def spy(objective, model, data, batch_size, seed):
+    def spy(objective, model, data, batch_size, seed, *cache):
         seen.append(len(data))
-        return real(objective, model, data, batch_size, seed)
+        return real(objective, model, data, batch_size, seed, *cache)
 
     monkeypatch.setattr(train_module, "evaluate", spy)
     data = tiny_dataset(frames=24)
@@ -128,3 +129,106 @@ def test_mpc_memo_answers_repeated_rows_and_can_be_off() -> None:
     tiny = MPCPlanner(memo_rows=1)  # full after one row: cleared, never larger than its limit
     tiny.plan(inp)
     assert len(tiny._memo) <= 1
+
+
+# --- weight_refresh: planner-derived weights reused from a per-frame cache -------------------------
+
+
+def _train_log(objective: str, refresh: int, planner: str = "idm", steps: int = 20) -> tuple[list, R2P2Predictor]:
+    data = tiny_dataset(frames=24)  # 18 training frames: 5 batches of 4 per pass
+    cfg = TrainConfig(steps=steps, eval_every=5, batch_size=4, holdout=0.25, seed=1, k=3, select_on="last",
+                      weight_refresh=refresh)
+    result = train(build_objective(objective, make_planner(planner)), R2P2Predictor(SCENARIO, seed=0, hidden=8),
+                   data, cfg)
+    return result.log, result.model
+
+
+def test_model_independent_weights_reused_train_the_same_model_with_fewer_planner_calls() -> None:
+    # grad_true with IDM (autograd) is a deterministic function of the true futures: reusing it is exact
+    exact_log, exact = _train_log("grad_true", 1)
+    cached_log, cached = _train_log("grad_true", 0)
+    for a, b in zip(exact.state_dict().values(), cached.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert [r["loss"] for r in exact_log] == pytest.approx([r["loss"] for r in cached_log], rel=1e-12)
+    calls = lambda log: sum(r["planner_calls"] + r["heldout_planner_calls"] for r in log)  # noqa: E731
+    assert 0 < calls(cached_log) < calls(exact_log) / 2
+    assert "weights_reused" not in exact_log[0] and cached_log[0]["weights_reused"] == 0.0
+    assert [r["weights_reused"] for r in cached_log[1:]] == [1.0, 1.0, 1.0]
+
+
+@pytest.mark.parametrize(("refresh", "computing_passes"), [(0, [0]), (2, [0, 2]), (3, [0, 3])])
+def test_weights_are_computed_only_in_refresh_passes(refresh: int, computing_passes: list[int]) -> None:
+    log, _ = _train_log("cf_max", refresh)  # one log row per pass (eval_every = 5 = batches per pass)
+    assert len(log) == 4
+    for p, row in enumerate(log):
+        computed = p in computing_passes
+        assert (row["planner_calls"] > 0) == computed, (p, row["planner_calls"])
+        assert (row["heldout_planner_calls"] > 0) == computed, (p, row["heldout_planner_calls"])
+        assert row["weights_reused"] == (0.0 if computed else 1.0)
+        assert ("unique_frac" in row) == computed  # a term of the planner calls only
+
+
+def test_refresh_one_is_the_exact_path_and_unweighted_objectives_ignore_the_option() -> None:
+    exact_log, exact = _train_log("cf_max", 1)
+    default_log, default = _train_log("cf_max", 1)
+    assert [r["loss"] for r in exact_log] == [r["loss"] for r in default_log]
+    nll_log, nll = _train_log("nll", 1)
+    nll0_log, nll0 = _train_log("nll", 0)
+    assert [r["loss"] for r in nll_log] == [r["loss"] for r in nll0_log] and "weights_reused" not in nll0_log[0]
+    with pytest.raises(ValueError, match="weight_refresh"):
+        TrainConfig(weight_refresh=-1)
+    with pytest.raises(TypeError, match="no planner-derived weights"):
+        build_objective("nll", make_planner("idm")).loss(nll, tiny_dataset().batch(slice(0, 4)),
+                                                         weights=train_module.RawWeights(torch.zeros(4, 3)))
+
+
+def test_weight_cache_maps_trimmed_slots_back_to_frames() -> None:
+    cache = train_module.WeightCache(frames=5, slots=4, refresh=2)
+    frames, slots = torch.tensor([3, 1]), torch.tensor([0, 2])
+    assert cache.get(frames, slots, 0) is None  # never computed
+    cache.put(frames, slots, train_module.RawWeights(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), nan=True), 0)
+    got = cache.get(torch.tensor([1, 3]), torch.tensor([2]), 1)  # another batch order and slot set
+    assert got is not None and got.nan
+    torch.testing.assert_close(got.w, torch.tensor([[float("nan")], [2.0]], dtype=torch.float64), equal_nan=True)
+    assert cache.get(frames, slots, 2) is None  # pass 2 starts a refresh: due again
+    assert cache.get(torch.tensor([0]), slots, 1) is None  # a frame never computed is always due
+    assert (cache.hits, cache.misses) == (1, 3)
+
+
+# --- eval.control_error_every: the control error on a subsample of steps ---------------------------
+
+
+def test_control_error_every_leaves_the_driving_and_subsamples_the_control_error() -> None:
+    from capo.evaluate import episode_seeds, run_episodes
+    from capo.predictors.constant_velocity import ConstantVelocityPredictor
+    from scenarios.jaywalk import jaywalk_config
+
+    cfg = jaywalk_config("test")
+    seeds = episode_seeds(0, 6)
+    every = {m: run_episodes(cfg, make_planner("idm"), ConstantVelocityPredictor(), seeds, 1, control_error_every=m)
+             for m in (1, 3)}
+    default = run_episodes(cfg, make_planner("idm"), ConstantVelocityPredictor(), seeds, 1)
+    drop = lambda row: {k: v for k, v in row.items() if k not in ("control_error", "planner_ms")}  # noqa: E731
+    assert [drop(r) for r in default] == [drop(r) for r in every[1]] == [drop(r) for r in every[3]]
+    assert [r["control_error"] for r in default] == [r["control_error"] for r in every[1]]
+    assert [r["control_error"] for r in every[3]] != [r["control_error"] for r in every[1]]
+    assert all(math.isfinite(r["control_error"]) and r["control_error"] >= 0 for r in every[3])
+    with pytest.raises(ValueError, match="control_error_every"):
+        run_episodes(cfg, make_planner("idm"), ConstantVelocityPredictor(), seeds[:1], 1, control_error_every=0)
+
+
+def test_new_options_keep_default_cells_hashes_and_enter_them_otherwise() -> None:
+    base = {c.label: c for c in cell_configs(load_grid_config("smoke"))}
+    changed = {c.label: c for c in cell_configs(load_grid_config("smoke", ["train.weight_refresh=0",
+                                                                           "eval.control_error_every=2"]))}
+    for label, cell in base.items():
+        d = cell.to_dict()
+        assert "control_error_every" not in d["eval"] and "weight_refresh" not in d.get("train", {})
+        new = changed[label].to_dict()
+        assert new["eval"]["control_error_every"] == 2 and changed[label].hash != cell.hash
+        if cell.kind == "trained":
+            assert new["train"]["weight_refresh"] == 0
+    with pytest.raises(ConfigError, match="control_error_every"):
+        load_grid_config("smoke", ["eval.control_error_every=0"])
+    with pytest.raises(ConfigError, match="weight_refresh"):
+        load_grid_config("smoke", ["train.weight_refresh=-1"])

@@ -23,6 +23,7 @@ from scipy.stats import binomtest
 
 from capo.report import (
     build_report,
+    cell_protocol,
     ranks,
     to_csv,
     to_json,
@@ -417,6 +418,16 @@ def _protocol_rows() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     return rows, configs + [_cell_config("oracle", 0, kind="baseline")]
 
 
+def test_protocol_states_the_time_saving_options() -> None:
+    config = _cell_config("cf_max", 0, steps=200, weight_refresh=0)
+    config["eval"]["control_error_every"] = 4
+    text = cell_protocol(config)
+    assert text["weight_refresh"] == "computed in the first pass, reused after"
+    assert text["control_error_every"] == "one step in 4 (t % 4 == 0)"
+    assert cell_protocol(_cell_config("cf_max", 0, weight_refresh=3))["weight_refresh"] == \
+        "recomputed every 3 passes, reused between"
+
+
 def test_protocol_in_every_format(tmp_path: Path) -> None:
     rows, configs = _protocol_rows()
     report = build_report(rows, runs=configs)
@@ -429,8 +440,11 @@ def test_protocol_in_every_format(tmp_path: Path) -> None:
     assert p["seeds"] == ("0", "1") and p["batch_size"] == ("64",) and p["lr"] == ("0.001",)
     assert p["k_train"] == ("10",) and p["test_episodes"] == ("40",)
     assert (p["k_test_learned"], p["k_test_oracle"]) == (("1",), ("5",))
+    # stores written before the two options hold neither field: the exact defaults
+    assert p["weight_refresh"] == ("recomputed every batch",) and p["control_error_every"] == ("every step",)
     assert report.row("idm", "oracle").kind == "baseline" and report.row("idm", "oracle").protocol == {
-        "test_episodes": "40", "test_seed": "0", "k_test_learned": "1", "k_test_oracle": "5"}
+        "test_episodes": "40", "test_seed": "0", "k_test_learned": "1", "k_test_oracle": "5",
+        "control_error_every": "every step"}
     (oracle,) = [pc for pc in report.paired["idm"] if pc.objective == "oracle"]
     assert oracle.baseline and oracle.seeds == 2  # known a baseline from its config
     md = to_markdown(report)

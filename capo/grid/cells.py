@@ -27,6 +27,16 @@ CELL_THREADS = 1
 log = logging.getLogger("capo")
 
 
+# Fields added after stores were written: left out of a cell's dict (and hash) at their default,
+# so a store of the default protocol keeps its hashes.
+_LATER_FIELDS = {"control_error_every": 1, "weight_refresh": 1}
+
+
+def _without_defaults(config: Any, later: dict[str, Any]) -> dict[str, Any]:
+    """``asdict(config)`` without the ``later`` fields that hold their default value."""
+    return {k: v for k, v in asdict(config).items() if not (k in later and v == later[k])}
+
+
 @dataclass(frozen=True)
 class Cell:
     """One grid cell. ``kind="baseline"`` cells evaluate a registered predictor; ``"trained"`` cells train one."""
@@ -54,9 +64,9 @@ class Cell:
         """JSON-able form, as stored in the result store (``planner_spec`` decoded)."""
         out: dict[str, Any] = {"scenario": self.scenario, "planner": self.planner, "planner_spec": self.planner_spec,
                                "objective": self.objective, "seed": self.seed, "kind": self.kind,
-                               "eval": asdict(self.eval)}
+                               "eval": _without_defaults(self.eval, _LATER_FIELDS)}
         if self.kind == "trained":
-            out["collect"], out["train"] = asdict(self.collect), asdict(self.train)
+            out["collect"], out["train"] = asdict(self.collect), _without_defaults(self.train, _LATER_FIELDS)
             if self.objective_options:  # absent when default, so older stores keep their hashes
                 out["objective_options"] = self.objective_options
         return out
@@ -271,7 +281,8 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
             trained = train_cell(cell, Path(root), planner)
             k = cell.eval.k_learned
         trained_at = time.perf_counter()
-        rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done)
+        rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done,
+                            control_error_every=cell.eval.control_error_every)
         done = time.perf_counter()
         return CellResult(cell, rows, trained.log, trained.artifacts, done - start, train_s=trained_at - start,
                           eval_s=done - trained_at)

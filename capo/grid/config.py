@@ -38,10 +38,15 @@ class EvalConfig:
     seed: int = 0  # evaluation seed: selects the test-episode seed list
     k_learned: int = 1  # [samples] per agent for learned predictors at test time (paper: 1 for R2P2)
     k_oracle: int = 5  # [samples] per agent for the oracle at test time (paper: 5)
+    # [steps] the control error is scored on every this-many-th step (capo.evaluate.run_episodes):
+    # 1 = every step; more saves the second planner call of the other steps (an unbiased subsample)
+    control_error_every: int = 1
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.control_error_every < 1:
+            raise ValueError(f"control_error_every must be >= 1 step, got {self.control_error_every}")
         if self.k_learned < 1 or self.k_oracle < 1:
             raise ValueError(f"k_learned and k_oracle must be >= 1, got {self.k_learned}, {self.k_oracle}")
 

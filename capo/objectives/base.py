@@ -46,7 +46,7 @@ from __future__ import annotations
 import abc
 import logging
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -251,6 +251,19 @@ def require_likelihood(objective: str, model: Any) -> None:
                         f"[B, N]); got {type(model).__name__}")
 
 
+@dataclass(frozen=True)
+class RawWeights:
+    """A batch's raw planner-derived weights, as the weighted NLL takes them.
+
+    ``w [B, N]`` (NaN where unusable), ``nan`` (non-finite inputs were found upstream, for
+    ``stats["nan_batches"]``), ``terms`` (extra log terms of the computation, e.g. ``unique_frac``).
+    """
+
+    w: Tensor
+    nan: bool = False
+    terms: dict[str, float] = field(default_factory=dict)
+
+
 # --- the base class ---------------------------------------------------------------------------
 
 
@@ -272,6 +285,7 @@ class Objective(abc.ABC):
     Options: ClassVar[type] = NoOptions
     metric_key: ClassVar[str] = "loss"
     samples_option: ClassVar[str | None] = None
+    caches_weights: ClassVar[bool] = False  # its loss is a weighted NLL whose weights may be reused
 
     def __init__(self, planner: Planner, *, name: str | None = None, **options: Any) -> None:
         self.name = name or type(self).__name__
@@ -280,6 +294,7 @@ class Objective(abc.ABC):
         self.estimator = "likelihood"
         self.notes: list[str] = []
         self.stats: dict[str, int] = {k: 0 for k in STAT_KEYS}
+        self.last_weights: RawWeights | None = None  # the raw weights the last loss() computed, if any
 
     def set_options(self, **options: Any) -> None:
         """Replace some options (e.g. the sample count from a training config)."""
@@ -290,16 +305,26 @@ class Objective(abc.ABC):
         """Raise ``TypeError`` when ``model`` is not a predictor this objective can train."""
         require_likelihood(self.name, model)
 
-    def loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
-        """-> (scalar loss, terms). Terms always hold ``loss``, ``nll`` and ``planner_calls``."""
+    def loss(self, model: nn.Module, batch: SceneBatch,
+             weights: RawWeights | None = None) -> tuple[Tensor, dict[str, float]]:
+        """-> (scalar loss, terms). Terms always hold ``loss``, ``nll`` and ``planner_calls``.
+
+        ``weights``: raw weights computed earlier for this batch (a :class:`PlannerWeightedObjective`
+        only; :class:`capo.train.WeightCache`); the planner is then not called.
+        """
         self.check_model(model)
         if batch.agents_future is None:
             raise ValueError(f"objective {self.name!r} needs a training batch (agents_future)")
+        if weights is not None and not self.caches_weights:
+            raise TypeError(f"objective {self.name!r} has no planner-derived weights to reuse")
         self.stats["batches"] += 1
+        self.last_weights = None
         calls = self.stats["planner_calls"]
         if not bool(batch.mask.any()):
             self.stats["empty_batches"] += 1
             loss, terms = self.empty_loss(model, batch)
+        elif weights is not None:
+            loss, terms = self.loss_with_weights(model, batch, weights)
         else:
             loss, terms = self.compute_loss(model, batch)
         terms["loss"] = float(loss.detach())
@@ -313,6 +338,11 @@ class Objective(abc.ABC):
     def empty_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         """Loss of a batch without a valid agent: zero, with zero gradients."""
         return zero_loss(model), {"nll": 0.0}
+
+    def loss_with_weights(self, model: nn.Module, batch: SceneBatch,
+                          weights: RawWeights) -> tuple[Tensor, dict[str, float]]:
+        """The loss with raw weights computed earlier (objectives with ``caches_weights`` only)."""
+        raise TypeError(f"objective {self.name!r} has no planner-derived weights to reuse")
 
     # --- for subclasses -------------------------------------------------------------------------
 
@@ -361,4 +391,32 @@ class Objective(abc.ABC):
             self.stats["zero_weight_batches"] += 1
             return 0.0 * nll.nan_to_num(0.0, 0.0, 0.0).sum(), terms
         loss = (weights * torch.where(positive, nll, torch.zeros_like(nll))).sum() / count
+        return loss, terms
+
+
+class PlannerWeightedObjective(Objective):
+    """A weighted NLL whose raw weights come from the planner (``grad_*``, ``cf_*``): ``raw_weights``.
+
+    The weights are constants of the loss, so a trainer may compute them for a frame once and
+    reuse them for a while (``TrainConfig.weight_refresh``, :class:`capo.train.WeightCache`):
+    ``loss(model, batch, weights=...)`` then skips the planner. ``last_weights`` holds what the
+    last ``loss`` computed (``None`` when it reused weights or the batch had no valid agent).
+    """
+
+    caches_weights = True
+
+    @abc.abstractmethod
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> RawWeights:
+        """Raw weights of a batch with at least one valid agent (calls the planner)."""
+
+    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+        raw = self.raw_weights(model, batch)
+        self.last_weights = raw
+        return self.loss_with_weights(model, batch, raw)
+
+    def loss_with_weights(self, model: nn.Module, batch: SceneBatch,
+                          weights: RawWeights) -> tuple[Tensor, dict[str, float]]:
+        loss, terms = self.weighted_nll(model.log_prob(batch), weights.w, batch.mask, self.options,
+                                        nan=weights.nan, event=self.path_events(batch))
+        terms.update(weights.terms)
         return loss, terms

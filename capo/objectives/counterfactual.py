@@ -17,11 +17,11 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from capo.batch import SceneBatch
 from capo.counterfactual import DEFAULT_CHUNK, Reduce, counterfactual_controls
-from capo.objectives.base import Objective, WeightOptions
+from capo.objectives.base import PlannerWeightedObjective, RawWeights, WeightOptions
 from planners.base import Planner
 
 
@@ -40,7 +40,7 @@ class CounterfactualOptions(WeightOptions):
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}")
 
 
-class CounterfactualObjective(Objective):
+class CounterfactualObjective(PlannerWeightedObjective):
     """NLL weighted by a reduction over ``k`` of ``|u - u_nk|``; subclasses set ``reduce``."""
 
     Options = CounterfactualOptions
@@ -51,16 +51,14 @@ class CounterfactualObjective(Objective):
         super().__init__(planner, **options)
         self.estimator = "counterfactual"
 
-    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> RawWeights:
         o: CounterfactualOptions = self.options
         with torch.no_grad():
             samples = model.sample(batch, o.k)
         res = counterfactual_controls(self.planner, batch, samples, o.chunk_size)
         self.count_planner(res.planner_calls, res.unique_rows)
-        loss, terms = self.weighted_nll(model.log_prob(batch), res.weights(self.reduce), batch.mask, o,
-                                        nan=bool(res.nonfinite.any()), event=self.path_events(batch))
-        terms["unique_frac"] = res.unique_rows / max(res.total_rows, 1)
-        return loss, terms
+        return RawWeights(res.weights(self.reduce), nan=bool(res.nonfinite.any()),
+                          terms={"unique_frac": res.unique_rows / max(res.total_rows, 1)})
 
 
 class CFMaxObjective(CounterfactualObjective):

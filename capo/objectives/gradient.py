@@ -51,7 +51,14 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.counterfactual import DEFAULT_CHUNK, swap_controls
-from capo.objectives.base import Objective, WeightOptions, finite_agents, per_sample_input, standing_still
+from capo.objectives.base import (
+    PlannerWeightedObjective,
+    RawWeights,
+    WeightOptions,
+    finite_agents,
+    per_sample_input,
+    standing_still,
+)
 from capo.objectives.estimators import choose_estimator, estimator_note, planner_label
 from planners.base import Planner, PlannerInput, as_planner
 
@@ -148,8 +155,8 @@ def l1_sensitivity(grad: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask, w, torch.zeros_like(w))
 
 
-class GradientObjective(Objective):
-    """NLL weighted by the L1 norm of the planner's control gradient; subclasses implement ``raw_weights``."""
+class GradientObjective(PlannerWeightedObjective):
+    """NLL weighted by the L1 norm of the planner's control gradient; subclasses implement ``sensitivities``."""
 
     Options = GradientOptions
     estimators: ClassVar[tuple[str, ...]] = METHODS
@@ -162,12 +169,11 @@ class GradientObjective(Objective):
             self.note(note)
 
     @abc.abstractmethod
-    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+    def sensitivities(self, model: nn.Module, batch: SceneBatch) -> Tensor:
         """Raw weights [B, N]; NaN where unusable (zeroed and counted by the reduction)."""
 
-    def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
-        w = self.raw_weights(model, batch)
-        return self.weighted_nll(model.log_prob(batch), w, batch.mask, self.options, event=self.path_events(batch))
+    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> RawWeights:
+        return RawWeights(self.sensitivities(model, batch))
 
     def gradient(self, inp: PlannerInput) -> Tensor:
         """``d u / d futures`` ``[B, N, T, 2]`` of K = 1 problems with the objective's estimator (counted).
@@ -203,7 +209,7 @@ class GradTrueObjective(GradientObjective):
         >>> obj = build_objective("grad_true", StopperPlanner())  # smoothed differences, 0.5 m (noted)
     """
 
-    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+    def sensitivities(self, model: nn.Module, batch: SceneBatch) -> Tensor:
         return l1_sensitivity(self.gradient(batch.true_planner_input()), batch.mask)
 
 
@@ -216,7 +222,7 @@ class GradPredObjective(GradientObjective):
 
     Options = GradPredOptions
 
-    def raw_weights(self, model: nn.Module, batch: SceneBatch) -> Tensor:
+    def sensitivities(self, model: nn.Module, batch: SceneBatch) -> Tensor:
         k = self.options.k
         with torch.no_grad():
             samples = model.sample(batch, k)  # [B, N, K, T, 2], constants here
