@@ -49,6 +49,11 @@ class AttentionObjective(Objective):
     """
 
     predictor = "attention"
+    label = "Attention"
+    latex = "Attention"
+    group = "baseline"
+    order = 4
+    likelihood_of_family = True
     weighted: ClassVar[bool] = False
 
     def check_model(self, model: Any) -> None:
@@ -88,6 +93,11 @@ class AttentionObjective(Objective):
 class AttentionWeightObjective(AttentionObjective):
     """Agents' NLL weighted by the head-averaged ego attention ``alpha`` (detached) + ego NLL (Algorithm 1)."""
 
+    label = "Attention Weight_alpha"
+    latex = r"Attention Weight$_{\alpha}$"
+    group = "ours"
+    order = 9
+    likelihood_of_family = False
     Options = WeightOptions
     weighted = True
 

@@ -281,7 +281,15 @@ class Objective(abc.ABC):
     ints, keys ``STAT_KEYS``).
     """
 
-    predictor: ClassVar[str] = "r2p2"
+    predictor: ClassVar[str] = "r2p2"  # the model family it trains (a registered predictor name)
+    # How tables show it (capo.plugin_info): label, LaTeX label, group ("baseline" / "ours" /
+    # "other") and position (lower first; unset = after the built-ins, by name).
+    label: ClassVar[str | None] = None
+    latex: ClassVar[str | None] = None
+    group: ClassVar[str] = "other"
+    order: ClassVar[float] = float("inf")
+    # True for the plain likelihood of its model family: the grid pretrains that family with it
+    likelihood_of_family: ClassVar[bool] = False
     Options: ClassVar[type] = NoOptions
     metric_key: ClassVar[str] = "loss"
     samples_option: ClassVar[str | None] = None

@@ -73,6 +73,10 @@ class ControlErrorObjective(Objective):
         >>> loss, terms = obj.loss(model, batch)  # terms["control_error"] in m/s^2
     """
 
+    label = "R2P2 Gain_pi1"
+    latex = r"R2P2 Gain$_{\pi 1}$"
+    group = "baseline"
+    order = 1
     Options = ControlErrorOptions
     metric_key = "control_error"
     samples_option = "k"

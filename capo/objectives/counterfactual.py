@@ -69,10 +69,18 @@ class CFMaxObjective(CounterfactualObjective):
         >>> loss, terms = obj.loss(model, batch)  # terms: w_mean, w_max, unique_frac, ...
     """
 
+    label = "R2P2 Weight_pik"
+    latex = r"R2P2 Weight$_{\pi k}$"
+    group = "ours"
+    order = 8
     reduce = "max"
 
 
 class CFMeanObjective(CounterfactualObjective):
     """NLL weighted by ``mean_k |u - u_nk|`` (Table II, Weight_pi)."""
 
+    label = "R2P2 Weight_pi"
+    latex = r"R2P2 Weight$_{\pi}$"
+    group = "ours"
+    order = 7
     reduce = "mean"

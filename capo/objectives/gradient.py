@@ -209,6 +209,11 @@ class GradTrueObjective(GradientObjective):
         >>> obj = build_objective("grad_true", StopperPlanner())  # smoothed differences, 0.5 m (noted)
     """
 
+    label = "R2P2 Weight_grad-y"
+    latex = r"R2P2 Weight$_{\nabla \mathbf{y}}$"
+    group = "baseline"
+    order = 3
+
     def sensitivities(self, model: nn.Module, batch: SceneBatch) -> Tensor:
         return l1_sensitivity(self.gradient(batch.true_planner_input()), batch.mask)
 
@@ -220,6 +225,10 @@ class GradPredObjective(GradientObjective):
     sample, so the weight measures the planner's sensitivity where the model puts mass.
     """
 
+    label = "R2P2 Weight_grad-yhat"
+    latex = r"R2P2 Weight$_{\nabla \hat{\mathbf{y}}}$"
+    group = "baseline"
+    order = 2
     Options = GradPredOptions
 
     def sensitivities(self, model: nn.Module, batch: SceneBatch) -> Tensor:

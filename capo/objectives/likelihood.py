@@ -21,6 +21,12 @@ class NLLObjective(Objective):
         >>> loss, terms = NLLObjective(planner).loss(model, batch)
     """
 
+    label = "R2P2 Gain_y"
+    latex = r"R2P2 Gain$_{\mathbf{y}}$"
+    group = "baseline"
+    order = 0
+    likelihood_of_family = True
+
     def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         logq = model.log_prob(batch)
         w = batch.mask.to(logq.dtype)  # uniform: the shared reduction then is the plain mean

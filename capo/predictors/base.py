@@ -23,6 +23,12 @@ class Predictor(nn.Module):
     name: ClassVar[str] = "predictor"
     has_likelihood: ClassVar[bool] = False
     trainable: ClassVar[bool] = False
+    default_k: ClassVar[int] = 1  # [samples] per agent at test time unless the caller says otherwise
+    # How tables show it when it is an arm of its own (an untrained reference row, capo.plugin_info)
+    label: ClassVar[str | None] = None
+    latex: ClassVar[str | None] = None
+    group: ClassVar[str] = "reference"
+    order: ClassVar[float] = float("inf")
 
     def __init__(self, horizon: int) -> None:
         super().__init__()

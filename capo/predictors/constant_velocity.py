@@ -66,6 +66,9 @@ class ConstantVelocityPredictor(Predictor):
     """
 
     name = "constant_velocity"
+    label = "Constant velocity"
+    latex = r"\textit{Constant velocity}"
+    order = 6
     has_likelihood = _HasLikelihood()  # type: ignore[assignment]
 
     def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0, window: int = 2) -> None:

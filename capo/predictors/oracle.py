@@ -21,6 +21,10 @@ class OraclePredictor(Predictor):
     """
 
     name = "oracle"
+    default_k = 5  # the paper's K for the oracle distribution
+    label = "Oracle distribution"
+    latex = r"\textit{Oracle distribution}"
+    order = 5
 
     def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0) -> None:
         self.scenario = scenario or JaywalkConfig()
