@@ -1,4 +1,4 @@
-"""Closed-loop prediction cost of the learned predictors' ``sample`` against what it did before.
+"""Closed-loop prediction cost of the learned predictors' ``sample`` against the general path.
 
     python benchmarks/predict.py [--models attention,r2p2] [--episodes 32] [--k 1] [--repeats 3] [--checkpoint PATH]
 
@@ -11,7 +11,7 @@ agents only, against (b) the natural alternative, the full ``forward`` (every sl
 encoder, attention, ego decoder) and a draw from its ``agent_dist`` with the same keyed noise.
 
 r2p2: (a) ``R2P2Predictor.sample``, one-step features (``step_features``) and no log q,
-against (b) the sampler as it was, ``road_features`` of a length-1 path at every step and
+against (b) the general path sampler, ``road_features`` of a length-1 path at every step and
 the path log q, which a closed loop does not use.
 
 Both sides draw the same numbers (checked bitwise on valid agents and printed). Default
@@ -54,13 +54,13 @@ class _Batches:
 
 
 def full_forward_sample(model: AttentionPredictor, batch: SceneBatch, k: int) -> torch.Tensor:
-    """What ``sample`` did before it skipped padding and the ego branch: [B, N, K, T, 2]."""
+    """The full forward pass (every slot, the ego branch) and a draw from its agent mixture: [B, N, K, T, 2]."""
     out = model(batch)
     return rsample_mixture(out.agent_dist, k, batch) + out.agent_origin[:, :, None, None]
 
 
-def r2p2_before(model: R2P2Predictor, batch: SceneBatch, k: int) -> torch.Tensor:
-    """What R2P2's ``sample`` did before: road_features per step and the path log q: [B, N, K, T, 2]."""
+def r2p2_path_sample(model: R2P2Predictor, batch: SceneBatch, k: int) -> torch.Tensor:
+    """R2P2's general path rollout: road_features per step and the path log q: [B, N, K, T, 2]."""
     return model._rollout(batch, k, with_log_prob=True, step_wise=False)[0]
 
 
@@ -115,7 +115,7 @@ def main() -> None:
         elif name == "r2p2":
             model = trained if isinstance(trained, R2P2Predictor) else R2P2Predictor(cfg, seed=0, hidden=64)
             model.eval()
-            compare(name, model.sample, lambda b, k, m=model: r2p2_before(m, b, k), batches, args.k, args.repeats)
+            compare(name, model.sample, lambda b, k, m=model: r2p2_path_sample(m, b, k), batches, args.k, args.repeats)
         else:
             raise SystemExit(f"unknown model {name!r}; known: attention, r2p2")
 

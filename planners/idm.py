@@ -21,8 +21,8 @@ class IDMConfig:
     min_gap: float = 2.0  # [m] s0, the gap the ego stops at
     delta: float = 4.0  # [-] free-road exponent
     # [m/s^2] output floor is -max_brake: the hardest *planned* braking (plausible 6-9; the vehicle itself
-    # brakes to JaywalkConfig.accel_min = -9). Calibrated 8 -> 6 (issue 9, results/calibration.md): at 8 a
-    # constant-velocity predictor could stop for almost every crossing it saw (2.5 % collisions).
+    # brakes to the scenario's accel_min, -9 in jaywalk). 6 because with 8 m/s^2 a constant-velocity
+    # predictor could stop for almost every crossing it saw (2.5 % collisions; results/calibration.md).
     max_brake: float = 6.0
     lateral_margin: float = 0.3  # [m] extra clearance beside the ego footprint
 

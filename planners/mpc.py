@@ -53,9 +53,9 @@ class MPCConfig:
     condensed: bool = False  # True: eliminate s, v (a and slacks only); False: keep them + dynamics rows
     eps_abs: float = 3.0e-3  # [-] OSQP tolerance of the first pass (then polished, see the class)
     eps_rel: float = 3.0e-3  # [-]
-    # [-] tightest tolerance of the continued passes when polishing fails. 1e-5, not 1e-7: on near-degenerate
-    # stops the passes below 1e-5 took 0.7 % of the solves and a quarter of all ADMM iterations of a
-    # closed-loop evaluation, for controls that moved by < 1e-4 m/s^2 (BENCHMARKS.md, MPC)
+    # [-] tightest tolerance of the continued passes when polishing fails. No tighter: on near-degenerate
+    # stops, passes below 1e-5 (to 1e-7) take 0.7 % of the solves and a quarter of all ADMM iterations of a
+    # closed-loop evaluation, for controls that move by < 1e-4 m/s^2 (CHANGELOG.md, 2026-12-15)
     eps_refine: float = 1.0e-5
     max_iter: int = 4000  # [-] OSQP iteration cap per pass; hitting it counts as a failure
     polish: bool = True  # [-] OSQP solution polishing (active-set refinement)

@@ -1,4 +1,4 @@
-"""Competence check of the learned predictors (issue 9): do they beat constant velocity?
+"""Competence check of the learned predictors: do they beat constant velocity?
 
     python scripts/competence.py [--train-episodes 128] [--test-episodes 32] [--epochs 10]
         [--lr 1e-3] [--hidden 64] [--drive-episodes 100] [--models r2p2,attention]
@@ -115,7 +115,7 @@ def fmt(x: float, digits: int = 2) -> str:
 
 
 def report(args: argparse.Namespace, info: dict[str, Any]) -> str:
-    lines = ["# Competence of the learned predictors (issue 9)", "",
+    lines = ["# Competence of the learned predictors", "",
              "Measured on today's scenario defaults; another engineer is recalibrating the scenario "
              "concurrently, so these figures will be re-measured after that lands.", "",
              "Command (one thread, 2-core machine shared with other jobs, so wall times are noisy):", "",

@@ -1,4 +1,4 @@
-"""How many smoothed-estimator directions the gradient weights need (issue 10, results/budget.md).
+"""How many smoothed-estimator directions the gradient weights need (results/budget.md).
 
 Computes the stopper's ``grad_true`` / ``grad_pred`` raw weights of one training batch with all
 2T antithetic directions and with fewer, and prints time, zero share and the correlation of

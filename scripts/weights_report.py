@@ -1,4 +1,4 @@
-"""Weight statistics of the weighted objectives on expert frames (issue 9 part 4, "weights that mean something").
+"""Weight statistics of the weighted objectives on expert frames (zero share, ESS, event lift).
 
     python scripts/weights_report.py [--episodes 6] [--frames 128] [--steps 100] [--root /tmp/weights]
                                      [--planners idm,stopper,mpc] [--objectives grad_true,...] [--json out.json]
@@ -12,8 +12,8 @@ fraction of the valid agents, mean over batches), max / mean (mean over the batc
 it is defined), the share of batches whose weights are all zero, and the pooled event
 lift (mean weight of agents whose true future enters the ego's path over that of the
 others, pooled over the frames). The gradient objectives run with the estimator
-``auto`` picks now and with the ones it picked before (``finite_difference`` for the
-stopper), and with ``smoothed`` where ``auto`` picks an exact gradient.
+``auto`` picks, with ``finite_difference`` for the stopper (where ``auto`` picks
+``smoothed``), and with ``smoothed`` where ``auto`` picks an exact gradient.
 """
 
 from __future__ import annotations
@@ -75,11 +75,11 @@ def variants(name: str, planner_name: str) -> list[tuple[str, dict]]:
         return [("-", {})]
     small = {"k": 2} if name == "grad_pred" else {}
     if planner_name == "stopper":
-        return [("finite_difference (before)", {**small, "method": "finite_difference"}),
-                ("smoothed (auto, after)", small),
+        return [("finite_difference", {**small, "method": "finite_difference"}),
+                ("smoothed (auto)", small),
                 ("smoothed, sigma 1 m (option)", {**small, "smooth_sigma": 1.0})]
     exact = "autograd" if planner_name == "idm" else "sensitivity"
-    return [(f"{exact} (auto, before = after)", small), ("smoothed (option)", {**small, "method": "smoothed"})]
+    return [(f"{exact} (auto)", small), ("smoothed (option)", {**small, "method": "smoothed"})]
 
 
 def main() -> None:
