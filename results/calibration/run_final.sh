@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The confirmation runs behind results/calibration.md: 500 test episodes per evaluation seed (0 and 1),
-# oracle (K=5) and constant velocity, one process at a time, frozen defaults (no overrides).
+# The full confirmation planned for results/calibration.md (not run for mpc, which has 200 episodes
+# per seed in run_now.sh): 500 test episodes per evaluation seed (0 and 1), oracle (K=5) and constant
+# velocity, one process at a time, frozen defaults (no overrides).
 set -u
 cd "$(dirname "$0")/../.."
 export PYTHONPATH="$PWD"

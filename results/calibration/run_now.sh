@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# What was actually run for results/calibration.md under the time and CPU budget of the session
-# (frozen defaults, no overrides; one process at a time, in this order).
+# The confirmation runs results/calibration.md reports (frozen defaults, no overrides; one process
+# at a time, in this order): idm and stopper 500 episodes, mpc 200, per evaluation seed.
 set -u
 cd "$(dirname "$0")/../.."
 export PYTHONPATH="$PWD"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The paper preset as it stands since session 7 (issue 10: weights computed in the first pass and
-# reused, the control error on one step in 5, the MPC's final tolerance 1e-5), in two thirds into
+# The paper preset (planner-derived weights computed in the first pass and reused, the control
+# error on one step in 5, the MPC's final tolerance 1e-5), in two thirds into
 # one store: idm + stopper, then mpc; the last call writes the full tables and plots (everything
 # done is skipped). Resumes after an interruption: rerun it. Wall time and peak memory per third:
 # $OUT/time-<third>.txt (GNU time -v; a resumed third appends a segment, so sum the segments).
