@@ -142,20 +142,12 @@ def collect_task(cell: Cell, root: str, on_episode_done: Callable[[int], None] |
     return str(path)
 
 
-PRETRAIN_OBJECTIVE = {"r2p2": "nll", "attention": "attention"}  # plain likelihood of each model family
-
-
-def _model_family(objective: str) -> str:
-    from capo.registry import OBJECTIVES
-
-    return OBJECTIVES.get(objective).predictor
-
-
 def pretrain_path(cell: Cell, root: Path) -> Path:
     """Where the shared NLL pretraining of this cell's (planner, seed, model family) lives."""
+    from capo.plugin_info import model_family
     from capo.store import cell_hash
 
-    family = _model_family(cell.objective)
+    family = model_family(cell.objective)
     t = cell.train
     key = cell_hash({"dataset": dataset_path(cell, root).name, "family": family, "seed": t.seed,
                      "steps": t.pretrain_steps, "batch_size": t.batch_size, "lr": t.lr, "hidden": t.hidden,
@@ -176,6 +168,7 @@ def pretrain_task(cell: Cell, root: str) -> str:
 
     from capo.data import FrameDataset
     from capo.objectives import build_objective
+    from capo.plugin_info import model_family, pretrain_objective
     from capo.predictors.checkpoint import save_predictor
     from capo.registry import PREDICTORS, planner_from_spec
     from capo.scenarios import scenario_config
@@ -188,8 +181,8 @@ def pretrain_task(cell: Cell, root: str) -> str:
     data_path = dataset_path(cell, Path(root))
     if not data_path.exists():
         collect_task(cell, root)
-    family = _model_family(cell.objective)
-    objective = build_objective(PRETRAIN_OBJECTIVE[family], planner_from_spec(cell.planner_spec))
+    family = model_family(cell.objective)
+    objective = build_objective(pretrain_objective(family), planner_from_spec(cell.planner_spec))
     model = PREDICTORS.create(family, scenario=scenario_config(cell.scenario, "train"), seed=cell.seed,
                               hidden=cell.train.hidden)
     cfg = replace(cell.train, steps=cell.train.pretrain_steps, select_on="last", init="scratch", pretrain_steps=0)

@@ -22,11 +22,10 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 from capo.data import CollectConfig
+from capo.plugin_info import default_k, default_objectives
 from capo.train import TrainConfig
 
 BASELINES = ("oracle", "constant_velocity")
-ALL_OBJECTIVES = ("nll", "control_error", "grad_pred", "grad_true", "cf_mean", "cf_max", "attention",
-                  "attention_weight")
 
 
 class ConfigError(ValueError):
@@ -39,8 +38,10 @@ class EvalConfig:
 
     episodes: int = 100  # [episodes] per cell
     seed: int = 0  # evaluation seed: selects the test-episode seed list
-    k_learned: int = 1  # [samples] per agent for learned predictors at test time (paper: 1 for R2P2)
-    k_oracle: int = 5  # [samples] per agent for the oracle at test time (paper: 5)
+    k_learned: int = 1  # [samples] per agent for trained models at test time (paper: 1 for R2P2)
+    # [samples] per agent for the oracle at test time; by default the K its class declares
+    # (capo.plugin_info.default_k: 5, the paper's). Resolved here, so a cell's hash holds the number.
+    k_oracle: int = field(default_factory=lambda: default_k("oracle"))
     # [steps] the control error is scored on every this-many-th step (capo.evaluate.run_episodes):
     # 1 = every step; more saves the second planner call of the other steps (an unbiased subsample)
     control_error_every: int = 1
@@ -54,8 +55,9 @@ class EvalConfig:
             raise ValueError(f"k_learned and k_oracle must be >= 1, got {self.k_learned}, {self.k_oracle}")
 
     def k_for(self, predictor: str) -> int:
-        """Samples per agent at test time for a baseline name or a learned model."""
-        return self.k_oracle if predictor == "oracle" else self.k_learned
+        """Samples per agent at test time of a baseline (a registered predictor name): ``k_oracle`` for
+        the oracle, the ``default_k`` its class declares for any other (1 unless it says otherwise)."""
+        return self.k_oracle if predictor == "oracle" else default_k(predictor)
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,8 @@ class GridConfig:
     name: str = "custom"
     scenario: str = "jaywalk"
     planners: tuple[str, ...] = ("idm", "stopper", "mpc")
-    objectives: tuple[str, ...] = ALL_OBJECTIVES
+    # Every registered objective in table order by default (built-ins and entry-point plugins)
+    objectives: tuple[str, ...] = field(default_factory=default_objectives)
     baselines: tuple[str, ...] = BASELINES
     seeds: tuple[int, ...] = (0,)
     collect: CollectConfig = field(default_factory=CollectConfig)
@@ -244,5 +247,5 @@ def load_grid_config(preset: str = "quick", overrides: Sequence[str] = ()) -> Gr
     return cfg
 
 
-__all__ = ["BASELINES", "ALL_OBJECTIVES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "GridConfig", "build",
+__all__ = ["BASELINES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "GridConfig", "build",
            "parse_override", "preset_names", "load_grid_config"]
