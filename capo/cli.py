@@ -258,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predictor", required=True, help="registered name or a .safetensors checkpoint")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--k", type=int, default=None, help="samples per agent (default: 5 oracle, 1 learned)")
+    p.add_argument("--k", type=int, default=None,
+                   help="samples per agent (default: the predictor class's declared default_k; 1 for a checkpoint)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_common(p)
     p.set_defaults(func=cmd_eval)
