@@ -250,8 +250,12 @@ def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
 
 
 def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
-             on_episode_done: Callable[[int], None] | None = None) -> CellResult:
-    """Run one cell end to end. Never raises: a failure comes back as ``error``."""
+             on_episode_done: Callable[[int], None] | None = None,
+             on_stage: Callable[[str], None] | None = None) -> CellResult:
+    """Run one cell end to end. Never raises: a failure comes back as ``error``.
+
+    ``on_stage("eval")`` is called when the test episodes start (after training, for a trained cell).
+    """
     import torch
 
     from capo.evaluate import episode_seeds, run_episodes
@@ -274,6 +278,8 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
             trained = train_cell(cell, Path(root), planner)
             k = cell.eval.k_learned
         trained_at = time.perf_counter()
+        if on_stage is not None:
+            on_stage("eval")
         rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done,
                             control_error_every=cell.eval.control_error_every)
         done = time.perf_counter()
