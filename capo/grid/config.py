@@ -100,6 +100,10 @@ class GridConfig:
     objective_options: dict[str, dict[str, Any]] = field(default_factory=dict)
     # The diagnose stage after the cells (``[diagnose]``); not in any cell's hash.
     diagnose: DiagnoseGridConfig = field(default_factory=DiagnoseGridConfig)
+    # [s] wall-time limit of each task of a cell (its data collection, pretraining, training + test
+    # episodes, diagnosis), past which the task's worker is killed and the cell fails; 0 = none.
+    # Not in any cell's hash. The slowest cell measured (results/sweep) took under 2 h.
+    cell_timeout_s: float = 6 * 3600.0
 
     def validate(self) -> None:
         """Every plugin name resolves; a bad one is a ``ConfigError`` listing the known names."""
@@ -135,6 +139,8 @@ class GridConfig:
             raise ConfigError("field 'seeds': at least one training seed is needed")
         if not self.planners:
             raise ConfigError("field 'planners': at least one planner is needed")
+        if self.cell_timeout_s < 0:
+            raise ConfigError(f"field 'cell_timeout_s' must be >= 0 s (0 = no limit), got {self.cell_timeout_s}")
 
 
 # ----------------------------------------------------------------------------- loading
