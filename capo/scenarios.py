@@ -1,8 +1,9 @@
 """Scenario plugins as capo uses them: resolve a name, build a split's config, describe the road.
 
 Every scenario comes through the ``capo.scenarios`` entry points (the built-in ``jaywalk``
-included) or :func:`capo.registry.register_scenario`; see :mod:`scenarios.base` for the
-protocol a scenario implements.
+included) or :func:`register_scenario`; see :mod:`scenarios.base` and ``docs/scenarios.md``
+for the protocol a scenario implements. Code under ``capo/`` knows no scenario by its module:
+where it needs one without being told, it takes :data:`DEFAULT_SCENARIO` from the registry.
 """
 
 from __future__ import annotations
@@ -30,6 +31,18 @@ def scenario_config(name: str = DEFAULT_SCENARIO, split: str = "train") -> Scena
     return get_scenario(name).config(split)
 
 
+def default_config(split: str = "train") -> ScenarioConfig:
+    """The ``split`` configuration of the default scenario (what a predictor built without one gets)."""
+    return scenario_config(DEFAULT_SCENARIO, split)
+
+
+def register_scenario(name: str, scenario: type[Scenario] | Scenario) -> type[Scenario] | Scenario:
+    """Register a scenario in-process (a :class:`scenarios.base.Scenario` subclass or instance) under ``name``."""
+    if not (isinstance(scenario, Scenario) or (isinstance(scenario, type) and issubclass(scenario, Scenario))):
+        raise TypeError(f"scenario {name!r} must be a scenarios.base.Scenario, got {scenario!r}")
+    return SCENARIOS.register(name, scenario)
+
+
 def register_envs() -> None:
     """Register every scenario's gymnasium environments; a scenario that fails is logged, not fatal."""
     for name in SCENARIOS.names():
@@ -39,4 +52,5 @@ def register_envs() -> None:
             log.warning("scenario %r: could not register its environments: %s", name, exc)
 
 
-__all__ = ["DEFAULT_SCENARIO", "get_scenario", "scenario_config", "register_envs"]
+__all__ = ["DEFAULT_SCENARIO", "get_scenario", "scenario_config", "default_config", "register_scenario",
+           "register_envs"]

@@ -11,8 +11,9 @@ from torch.distributions import Categorical, Independent, MixtureSameFamily, Nor
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor, sample_uniform, standard_normal
-from capo.predictors.r2p2 import N_ROAD_FEATURES, agent_frames, road_features
-from scenarios.jaywalk import JaywalkConfig
+from capo.predictors.r2p2 import N_ROAD_FEATURES, agent_frames, road_features, road_layout
+from capo.scenarios import default_config
+from scenarios.base import ScenarioConfig
 
 
 @dataclass(frozen=True)
@@ -146,7 +147,8 @@ class AttentionPredictor(Predictor):
     r"""Ego-attention encoder/decoder with Gaussian-mixture outputs (Leurent & Mercat 2019; Mercat 2020).
 
     A GRU encodes the ego past (with its speed and last acceleration); a shared GRU
-    encodes every agent's past (agent-centred, with the distances to both curbs). The ego
+    encodes every agent's past (agent-centred, with the road features of the scenario's
+    :class:`~scenarios.base.RoadLayout`: distances to both curbs, the nearest landmark). The ego
     encoding is the query of a multi-head attention whose keys and values are the tokens
     ``[ego; agents]``, an agent's token adding an embedding of its position and velocity
     relative to the ego to its encoding. Masked agents are excluded by
@@ -156,7 +158,7 @@ class AttentionPredictor(Predictor):
     ``alpha`` [B, N] and ``alpha_ego`` [B].
 
     Example:
-        >>> model = AttentionPredictor(JaywalkConfig(), hidden=32)
+        >>> model = AttentionPredictor(scenario_config("jaywalk"), hidden=32)
         >>> out = model(batch)  # AttentionOutput
         >>> loss = -(out.alpha.detach() * model.log_prob(batch)).sum() - model.ego_log_prob(batch).sum()
     """
@@ -165,14 +167,14 @@ class AttentionPredictor(Predictor):
     has_likelihood = True
     trainable = True
 
-    def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0, **options: Any) -> None:
-        scenario = scenario or JaywalkConfig()
+    def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, **options: Any) -> None:
+        scenario = scenario if scenario is not None else default_config()
         super().__init__(horizon=scenario.future_steps)
         self.scenario = scenario
         self.config = c = AttentionConfig(**options)
         self.seed = seed
-        self.dt = scenario.geometry.dt  # [s]
-        self.geometry = scenario.geometry
+        self.dt = scenario.dt  # [s]
+        self.layout = road_layout(scenario)
         h = c.hidden
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -209,7 +211,7 @@ class AttentionPredictor(Predictor):
         index = batch.mask.flatten().nonzero().squeeze(1) if valid_only else None
         if index is not None:
             rows, row_origin = rows[index], row_origin[index]
-        feats = road_features(rows, rows[:, 0], row_origin, dt=self.dt, geometry=self.geometry,
+        feats = road_features(rows, rows[:, 0], row_origin, dt=self.dt, layout=self.layout,
                               position_scale=c.position_scale, velocity_scale=c.velocity_scale)
         _, h = self.agent_encoder(feats)
         h = h[0] if index is None else h.new_zeros(b * n, h.shape[-1]).index_copy(0, index, h[0])
@@ -229,7 +231,7 @@ class AttentionPredictor(Predictor):
         ego_past = batch.ego_past.to(dtype)
         ego_now = ego_past[:, -1]  # [B, 2]
         ego_rel = ego_past - ego_now[:, None]
-        ego_feats = road_features(ego_rel, ego_rel[:, 0], ego_now, dt=self.dt, geometry=self.geometry,
+        ego_feats = road_features(ego_rel, ego_rel[:, 0], ego_now, dt=self.dt, layout=self.layout,
                                   position_scale=c.ego_position_scale, velocity_scale=c.ego_velocity_scale)
         ego_state = batch.ego[:, 1:].to(dtype) / torch.tensor([c.ego_velocity_scale, c.accel_scale], dtype=dtype)
         ego_feats = torch.cat([ego_feats, ego_state[:, None].expand(-1, ego_feats.shape[1], -1)], dim=-1)

@@ -13,7 +13,11 @@ from capo.batch import SceneBatch
 class Predictor(nn.Module):
     """A trajectory predictor for every agent of a scene.
 
-    Subclasses are built as ``cls(scenario=JaywalkConfig, seed=int, **options)``.
+    Subclasses are built as ``cls(scenario=ScenarioConfig, seed=int, **options)``, the
+    configuration of any scenario (:class:`scenarios.base.ScenarioConfig`; ``None`` means the
+    default scenario's training split). What a model needs of the road it reads from
+    ``scenario.road_layout()``; its horizon ``T`` is ``scenario.future_steps``. A model that keeps
+    the configuration as ``self.scenario`` is checkpointed with it (``capo.predictors.checkpoint``).
 
     - ``sample(batch, k) -> [B, N, K, T, 2]`` futures in the road frame (metres);
     - ``log_prob(batch) -> [B, N]`` log-density of ``batch.agents_future`` (nats),

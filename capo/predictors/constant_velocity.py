@@ -23,7 +23,7 @@ evaluation has always used. The spread is a buffer, so a fitted model keeps it t
 :func:`capo.predictors.checkpoint.save_predictor` / ``load_predictor``.
 
 Example:
-    >>> cv = ConstantVelocityPredictor(JaywalkConfig()).fit_spread(train_frames)
+    >>> cv = ConstantVelocityPredictor(scenario_config("jaywalk")).fit_spread(train_frames)
     >>> cv.sample(batch, 1)       # [B, N, 1, T, 2], the mean path
     >>> cv.sample(batch, 10)      # [B, N, 10, T, 2], Gaussian samples around it
     >>> nll = -cv.log_prob(batch)  # [B, N] nats; 0 for masked agents
@@ -39,7 +39,8 @@ from torch import Tensor
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor, standard_normal
-from scenarios.jaywalk import JaywalkConfig
+from capo.scenarios import default_config
+from scenarios.base import ScenarioConfig
 
 if TYPE_CHECKING:
     from capo.data import FrameDataset
@@ -71,9 +72,10 @@ class ConstantVelocityPredictor(Predictor):
     order = 6
     has_likelihood = _HasLikelihood()  # type: ignore[assignment]
 
-    def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0, window: int = 2) -> None:
-        scenario = scenario or JaywalkConfig()
+    def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, window: int = 2) -> None:
+        scenario = scenario if scenario is not None else default_config()
         super().__init__(horizon=scenario.future_steps)
+        self.scenario = scenario
         if window < 1:
             raise ValueError(f"window must be >= 1 step, got {window}")
         self.window = window

@@ -9,8 +9,8 @@ from torch import Tensor
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor
+from capo.scenarios import default_config
 from scenarios.base import ScenarioConfig
-from scenarios.jaywalk import JaywalkConfig
 
 
 class OraclePredictor(Predictor):
@@ -27,7 +27,7 @@ class OraclePredictor(Predictor):
     order = 5
 
     def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0) -> None:
-        self.scenario = scenario or JaywalkConfig()
+        self.scenario = scenario if scenario is not None else default_config()
         super().__init__(horizon=self.scenario.future_steps)
         self.seed = seed
         self.generator = torch.Generator().manual_seed(seed)
@@ -40,6 +40,6 @@ class OraclePredictor(Predictor):
         """-> [B, N, K, T, 2]. Only the observed agents are simulated; the others stand still."""
         state = batch.sim_state
         if state is None:
-            raise ValueError("the oracle needs the simulator's pedestrian state (batch.sim_state); "
+            raise ValueError("the oracle needs the simulator's hidden state (batch.sim_state); "
                              "it can only be used in closed-loop evaluation")
         return self.scenario.oracle_sample(state, batch.mask, k, self.generator)

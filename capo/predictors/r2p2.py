@@ -11,38 +11,42 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.predictors.base import Predictor, standard_normal
-from scenarios.jaywalk import JaywalkConfig, RoadGeometry
+from capo.scenarios import default_config
+from scenarios.base import RoadLayout, ScenarioConfig
 
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geometry: RoadGeometry,
+def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layout: RoadLayout,
                   position_scale: float, velocity_scale: float) -> Tensor:
     """Normalised per-step features of a trajectory in an agent-centred frame.
 
     Arguments:
         rel: [..., L, 2] positions relative to the agent's current position (m).
         prev: [..., 2] the relative position one step before ``rel[..., 0, :]`` (m).
-        origin: [..., 2] the agent's current absolute position (m); the right curb is y = 0.
+        origin: [..., 2] the agent's current absolute position in the road frame (m).
+        layout: the scenario's road (``ScenarioConfig.road_layout()``): curbs and landmarks.
 
     Returns:
         [..., L, N_ROAD_FEATURES]: relative position and velocity (finite differences),
-        each divided by its scale; the distances to the right curb (y - 0) and to the
-        left curb (y - y_left) divided by ``position_scale``; the proximity to the nearest
-        curb, ``exp(-d / CURB_SCALE)`` (the pedestrians' crossing hazard rises as
+        each divided by its scale; the signed distances to the right curb (y - y_right) and
+        to the left curb (y - y_left) divided by ``position_scale``; the proximity to the
+        nearest curb, ``exp(-d / CURB_SCALE)`` (jaywalk's crossing hazard rises as
         ``exp(-d / 0.5 m)``); the on-road indicator ``tanh(depth / CURB_SCALE)``, with depth the
-        distance into the road from the nearer curb (negative on a sidewalk), which separates
-        crossers from walkers; the signed x offset to the nearest shop door divided by half
-        the door spacing, in [-1, 1); and the door proximity ``exp(-|dx| / DOOR_SCALE)``
-        (pedestrians pause within 1 m of a door).
+        distance into the road from the nearer curb (negative off the road), which separates
+        crossers from walkers; the signed x offset to the nearest landmark (jaywalk: a shop
+        door) divided by half the landmark spacing, in [-1, 1); and the landmark proximity
+        ``exp(-|dx| / DOOR_SCALE)`` (jaywalk's pedestrians pause within 1 m of a door). Both
+        landmark features are 0 on a road without landmarks.
     """
     full = torch.cat([prev[..., None, :], rel], dim=-2)
     vel = full.diff(dim=-2) / dt  # [..., L, 2] m/s
-    return _features(rel, vel, rel[..., 0] + origin[..., None, 0], rel[..., 1] + origin[..., None, 1],
-                     geometry, position_scale, velocity_scale)
+    return _features(rel, vel, rel[..., 0] + origin[..., None, 0],
+                     rel[..., 1] + (origin[..., None, 1] - layout.y_curb_right), layout, position_scale,
+                     velocity_scale)
 
 
-def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geometry: RoadGeometry,
+def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layout: RoadLayout,
                   position_scale: float, velocity_scale: float) -> Tensor:
     """:func:`road_features` of one step: rel, prev, origin [..., 2] -> [..., N_ROAD_FEATURES].
 
@@ -50,27 +54,45 @@ def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, geome
     floating-point operations on the same values) without the length-1 axis, the concatenation
     and the difference along it: the sampling loop calls it once per step.
     """
-    return _features(rel, (rel - prev) / dt, rel[..., 0] + origin[..., 0], rel[..., 1] + origin[..., 1],
-                     geometry, position_scale, velocity_scale)
+    return _features(rel, (rel - prev) / dt, rel[..., 0] + origin[..., 0],
+                     rel[..., 1] + (origin[..., 1] - layout.y_curb_right), layout, position_scale, velocity_scale)
 
 
-def _features(rel: Tensor, vel: Tensor, x: Tensor, y: Tensor, geometry: RoadGeometry, position_scale: float,
+def _features(rel: Tensor, vel: Tensor, x: Tensor, y: Tensor, layout: RoadLayout, position_scale: float,
               velocity_scale: float) -> Tensor:
-    """rel, vel [..., 2] (m, m/s) and absolute x, y [...] (m) -> [..., N_ROAD_FEATURES] (see road_features)."""
-    y_left = geometry.y_curb_left
-    curb = torch.minimum(y.abs(), (y - y_left).abs())  # [m] to the nearest curb
-    depth = torch.minimum(y, y_left - y)  # [m] into the road (negative on a sidewalk)
-    half = 0.5 * geometry.shop_spacing
-    door = torch.remainder(x - (geometry.x_min + geometry.shop_offset) + half, geometry.shop_spacing) - half
+    """rel, vel [..., 2] (m, m/s), absolute x [...] and y above the right curb [...] (m) -> [..., N_ROAD_FEATURES].
+
+    ``y`` is measured from the right curb (the shift applies to the agent's origin, which carries
+    no gradient, so the graph through ``rel`` is the same for every layout).
+    """
+    width = layout.width  # [m] y of the left curb above the right one
+    curb = torch.minimum(y.abs(), (y - width).abs())  # [m] to the nearest curb
+    depth = torch.minimum(y, width - y)  # [m] into the road (negative off it)
+    if layout.landmark_spacing is None:
+        offset = proximity = torch.zeros_like(x)
+    else:
+        half = 0.5 * layout.landmark_spacing
+        landmark = torch.remainder(x - layout.landmark_x + half, layout.landmark_spacing) - half
+        offset, proximity = landmark / half, torch.exp(-landmark.abs() / DOOR_SCALE)
     return torch.cat([rel / position_scale, vel / velocity_scale, (y / position_scale)[..., None],
-                      ((y - y_left) / position_scale)[..., None], torch.exp(-curb / CURB_SCALE)[..., None],
-                      torch.tanh(depth / CURB_SCALE)[..., None],
-                      (door / half)[..., None], torch.exp(-door.abs() / DOOR_SCALE)[..., None]], dim=-1)
+                      ((y - width) / position_scale)[..., None], torch.exp(-curb / CURB_SCALE)[..., None],
+                      torch.tanh(depth / CURB_SCALE)[..., None], offset[..., None], proximity[..., None]], dim=-1)
+
+
+def road_layout(scenario: ScenarioConfig) -> RoadLayout:
+    """``scenario.road_layout()``, or a ``ValueError`` saying what a learned predictor needs of the scenario."""
+    method = getattr(scenario, "road_layout", None)
+    layout = method() if callable(method) else None
+    if not isinstance(layout, RoadLayout):
+        got = "has no road_layout()" if not callable(method) else f"returned {type(layout).__name__} from road_layout()"
+        raise ValueError(f"scenario config {type(scenario).__name__} {got}: the learned predictors need a "
+                         "scenarios.base.RoadLayout (curbs and landmarks; see docs/scenarios.md)")
+    return layout
 
 
 N_ROAD_FEATURES = 10
 CURB_SCALE = 0.5  # [m] length scale of the curb-proximity feature
-DOOR_SCALE = 1.0  # [m] length scale of the door-proximity feature
+DOOR_SCALE = 1.0  # [m] length scale of the landmark-proximity feature
 
 
 def expm2(s: Tensor) -> Tensor:
@@ -145,7 +167,8 @@ class R2P2Predictor(Predictor):
     come from a GRU decoder whose state starts from a GRU encoding of the agent's past
     and is fed the generated prefix :math:`S_{<t}` (road-frame features: position and
     velocity, distances to both curbs, curb proximity, offset to and proximity of the
-    nearest shop door; see :func:`road_features`). The log-density is
+    nearest landmark of the scenario's :class:`~scenarios.base.RoadLayout`; see
+    :func:`road_features`). The log-density is
 
     .. math::
         \log q(S) = \sum_t \log \mathcal{N}(z_t; 0, I) - \operatorname{tr} s_t,
@@ -153,7 +176,7 @@ class R2P2Predictor(Predictor):
     since :math:`\log |\det e^{s}| = \operatorname{tr} s`. Agents are independent. The
     model works in each agent's frame (origin at its current position), so absolute
     x (up to hundreds of metres) never enters the networks (only its offset to the
-    nearest door). Output units: :math:`m_t` = ``mean_scale`` x (head output),
+    nearest landmark). Output units: :math:`m_t` = ``mean_scale`` x (head output),
     :math:`s_t` = log(``init_scale``) I + ``log_scale_gain`` x (head output), the head
     starting near zero, so an untrained model is close to a random walk in acceleration
     with per-step std ``init_scale``. Only valid agents are computed.
@@ -163,7 +186,7 @@ class R2P2Predictor(Predictor):
         Precise Generative Path Forecasting", ECCV 2018; Rhinehart et al., "PRECOG", ICCV 2019.
 
     Example:
-        >>> model = R2P2Predictor(JaywalkConfig(), seed=0, hidden=32)
+        >>> model = R2P2Predictor(scenario_config("jaywalk"), seed=0, hidden=32)
         >>> futures = model.sample(batch, k=4)  # [B, N, 4, T, 2], reparameterised
         >>> nll = -model.log_prob(batch)  # [B, N]; 0 for masked agents
     """
@@ -172,14 +195,14 @@ class R2P2Predictor(Predictor):
     has_likelihood = True
     trainable = True
 
-    def __init__(self, scenario: JaywalkConfig | None = None, seed: int = 0, **options: Any) -> None:
-        scenario = scenario or JaywalkConfig()
+    def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, **options: Any) -> None:
+        scenario = scenario if scenario is not None else default_config()
         super().__init__(horizon=scenario.future_steps)
         self.scenario = scenario
         self.config = R2P2Config(**options)
         self.seed = seed
-        self.geometry = scenario.geometry
-        self.dt = scenario.geometry.dt  # [s]
+        self.layout = road_layout(scenario)
+        self.dt = scenario.dt  # [s]
         h = self.config.hidden
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -211,7 +234,7 @@ class R2P2Predictor(Predictor):
 
     def _features(self, rel: Tensor, prev: Tensor, origin: Tensor) -> Tensor:
         c = self.config
-        return road_features(rel, prev, origin, dt=self.dt, geometry=self.geometry,
+        return road_features(rel, prev, origin, dt=self.dt, layout=self.layout,
                              position_scale=c.position_scale, velocity_scale=c.velocity_scale)
 
     def _encode(self, batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -329,7 +352,7 @@ class R2P2Predictor(Predictor):
         steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
         for t in range(self.horizon):
             if step_wise:
-                feats = step_features(prev1, prev2, origin_k, dt=self.dt, geometry=self.geometry,
+                feats = step_features(prev1, prev2, origin_k, dt=self.dt, layout=self.layout,
                                       position_scale=c.position_scale, velocity_scale=c.velocity_scale)
             else:
                 feats = self._features(prev1[:, None], prev2, origin_k)[:, 0]

@@ -12,12 +12,12 @@ pedestrian disc), timeout (more than ``max_time`` seconds).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import torch
 from torch import Tensor
 
-from ..base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, check_split
+from ..base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, RoadLayout, check_split
 from ..noise import CounterNoise
 from .geometry import RoadGeometry
 from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spawn, step
@@ -30,6 +30,9 @@ class JaywalkConfig:
     The defaults are frozen by the calibration of issue 9 (results/calibration.md) and pinned
     by tests/scenarios/test_calibration_pin.py: changing one means re-running the calibration.
     """
+
+    scenario: ClassVar[str] = "jaywalk"
+    scenario_version: ClassVar[int] = 1  # checkpoints without a recorded scenario are of this version
 
     geometry: RoadGeometry = field(default_factory=RoadGeometry)
     pedestrians: PedestrianConfig = field(default_factory=PedestrianConfig)
@@ -68,6 +71,12 @@ class JaywalkConfig:
         g = self.geometry
         return {"lane_center": g.ego_lane_center, "ego_length": g.ego_length, "ego_width": g.ego_width,
                 "agent_radius": g.pedestrian_radius, "speed_limit": g.speed_limit, "dt": g.dt}
+
+    def road_layout(self) -> RoadLayout:
+        """The learned predictors' view: the two curbs and the shop doors (the same on both sides) as landmarks."""
+        g = self.geometry
+        return RoadLayout(y_curb_right=g.y_curb_right, y_curb_left=g.y_curb_left, landmark_spacing=g.shop_spacing,
+                          landmark_x=g.x_min + g.shop_offset)
 
     def oracle_sample(self, state: PedestrianState, mask: Tensor, k: int, generator: torch.Generator) -> Tensor:
         """``K`` futures of the observed pedestrians (``mask [B, N]``) from the model itself: [B, N, K, T, 2].

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import pytest
 import torch
@@ -17,6 +17,7 @@ from capo.predictors.checkpoint import CheckpointError, load_predictor, save_pre
 from capo.predictors.r2p2 import N_ROAD_FEATURES, R2P2Predictor, expm2, road_features, step_features
 from capo.registry import PREDICTORS, register_predictor
 from planners.base import RoadSpec
+from scenarios.base import RoadLayout
 from scenarios.jaywalk import JaywalkConfig, RoadGeometry
 
 for _name, _cls in (("r2p2", R2P2Predictor), ("attention", AttentionPredictor)):
@@ -136,6 +137,8 @@ def test_checkpoint_round_trip(name: str, batch: SceneBatch, tmp_path) -> None:
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["predictor"] == name and meta["format_version"] == 1
     assert meta["scenario"]["past_steps"] == P and meta["scenario"]["future_steps"] == T
+    assert {k: meta["scenario"][k] for k in ("name", "version", "split")} == {"name": "jaywalk", "version": 1,
+                                                                             "split": "train"}
     loaded = load_predictor(path)
     assert type(loaded) is type(model)
     assert torch.equal(model.log_prob(batch), loaded.log_prob(batch))
@@ -248,12 +251,14 @@ def test_attention_sample_is_forward_agent_dist(batch: SceneBatch) -> None:
 
 
 def test_road_features_curbs_and_doors() -> None:
-    """Curb distances, curb proximity and the signed offset to the nearest shop door."""
+    """Curb distances, curb proximity and the signed offset to the nearest shop door (jaywalk's landmarks)."""
     geo = RoadGeometry()
+    layout = JaywalkConfig().road_layout()
     doors = geo.shop_doors()
     origin = torch.tensor([[float(doors[3]) + 2.0, -1.0], [float(doors[5]) - 7.0, geo.y_curb_left + 0.5]])
     rel = torch.zeros(2, 1, 2)
-    f = road_features(rel, torch.zeros(2, 2), origin, dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
+    kw = dict(dt=DT, layout=layout, position_scale=5.0, velocity_scale=2.0)
+    f = road_features(rel, torch.zeros(2, 2), origin, **kw)
     assert f.shape == (2, 1, N_ROAD_FEATURES)
     assert torch.allclose(f[:, 0, 4], origin[:, 1] / 5.0)  # y - 0 (the right curb)
     assert torch.allclose(f[:, 0, 5], (origin[:, 1] - geo.y_curb_left) / 5.0)
@@ -262,13 +267,48 @@ def test_road_features_curbs_and_doors() -> None:
     half = geo.shop_spacing / 2
     assert torch.allclose(f[:, 0, 8], torch.tensor([2.0, -7.0]) / half, atol=1e-5)
     assert torch.allclose(f[:, 0, 9], torch.exp(-torch.tensor([2.0, 7.0])), atol=1e-5)
-    on_road = road_features(rel[:1], torch.zeros(1, 2), torch.tensor([[0.0, 2.0]]), dt=DT, geometry=geo,
-                            position_scale=5.0, velocity_scale=2.0)
+    on_road = road_features(rel[:1], torch.zeros(1, 2), torch.tensor([[0.0, 2.0]]), **kw)
     assert on_road[0, 0, 7] > 0.99
     # translation along x by one door spacing changes nothing; relative inputs move with rel
     shifted = origin + torch.tensor([geo.shop_spacing, 0.0])
-    g = road_features(rel, torch.zeros(2, 2), shifted, dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
-    assert torch.allclose(f, g, atol=1e-4)
+    assert torch.allclose(f, road_features(rel, torch.zeros(2, 2), shifted, **kw), atol=1e-4)
+
+
+def test_jaywalk_road_layout_is_its_geometry() -> None:
+    g, layout = RoadGeometry(), JaywalkConfig().road_layout()
+    assert (layout.y_curb_right, layout.y_curb_left) == (0.0, g.road_width)
+    assert (layout.landmark_spacing, layout.landmark_x) == (g.shop_spacing, float(g.shop_doors()[0]))
+
+
+def test_road_features_follow_the_layout_not_y_zero() -> None:
+    """A road whose right curb is not at y = 0 gives the features of the same scene on jaywalk's road,
+    shifted with it; a road without landmarks gives zero landmark features at every x."""
+    g = torch.Generator().manual_seed(5)
+    rel, prev = torch.randn(64, 6, 2, generator=g), torch.randn(64, 2, generator=g)
+    origin = torch.stack([torch.rand(64, generator=g) * 200.0, torch.rand(64, generator=g) * 12.0 - 3.0], 1)
+    kw = dict(dt=DT, position_scale=5.0, velocity_scale=2.0)
+    base = RoadLayout(y_curb_right=0.0, y_curb_left=7.0, landmark_spacing=15.0, landmark_x=-25.0)
+    moved = RoadLayout(y_curb_right=-3.25, y_curb_left=3.75, landmark_spacing=15.0, landmark_x=-12.0)
+    f = road_features(rel, prev, origin, layout=base, **kw)
+    h = road_features(rel, prev, origin + torch.tensor([13.0, -3.25]), layout=moved, **kw)
+    assert torch.allclose(f, h, atol=1e-5)
+    bare = road_features(rel, prev, origin, layout=RoadLayout(y_curb_right=0.0, y_curb_left=7.0), **kw)
+    assert torch.equal(bare[..., :8], f[..., :8]) and (bare[..., 8:] == 0).all()
+    with pytest.raises(ValueError, match="y_curb_left"):
+        RoadLayout(y_curb_right=1.0, y_curb_left=1.0)
+    with pytest.raises(ValueError, match="landmark_spacing"):
+        RoadLayout(y_curb_right=0.0, y_curb_left=3.0, landmark_spacing=0.0)
+
+
+def test_learned_predictors_need_a_road_layout() -> None:
+    @dataclass(frozen=True)
+    class NoLayout:  # a configuration written before the protocol asked for road_layout()
+        future_steps: int = 30
+        dt: float = 0.1
+
+    for name in LEARNED:
+        with pytest.raises(ValueError, match="road_layout"):
+            PREDICTORS.get(name)(scenario=NoLayout(), **SMALL[name])
 
 
 def test_expm2_matches_matrix_exp() -> None:
@@ -418,10 +458,9 @@ def test_attention_weights(batch: SceneBatch) -> None:
 def test_step_features_equal_road_features_bitwise() -> None:
     """The sampling loop's one-step features are road_features' of a length-1 path, bit for bit."""
     g = torch.Generator().manual_seed(3)
-    geo = RoadGeometry()
     rel, prev = torch.randn(257, 2, generator=g), torch.randn(257, 2, generator=g)
     origin = torch.stack([torch.rand(257, generator=g) * 200.0 - 30.0, torch.rand(257, generator=g) * 12.0 - 3.0], 1)
-    kw = dict(dt=DT, geometry=geo, position_scale=5.0, velocity_scale=2.0)
+    kw = dict(dt=DT, layout=JaywalkConfig().road_layout(), position_scale=5.0, velocity_scale=2.0)
     assert torch.equal(step_features(rel, prev, origin, **kw), road_features(rel[:, None], prev, origin, **kw)[:, 0])
 
 
