@@ -16,6 +16,10 @@ from capo.scenarios import DEFAULT_SCENARIO, get_scenario
 from scenarios.base import Simulation, save_gif
 
 
+class NoRendererError(ValueError):
+    """The scenario has no renderer (an optional capability): ``capo render`` reports it in one line."""
+
+
 class _Tape(Predictor):
     """Passes predictions through and keeps them, for drawing."""
 
@@ -50,7 +54,11 @@ def render_episode(planner_name: str, predictor_spec: str, seed: int, out: Path,
     """Run test episode ``seed`` (episode seed list of ``capo eval --seed seed``, first one) and write a GIF."""
     world = get_scenario(scenario)
     cfg = world.config(split)
-    renderer = world.renderer(cfg)
+    try:
+        renderer = world.renderer(cfg)
+    except NotImplementedError as err:
+        raise NoRendererError(f"cannot render scenario {scenario!r}: {err} (a renderer is an optional part of a "
+                              "scenario; see docs/scenarios.md)") from err
     planner = make_planner(planner_name)
     tape = _Tape(build_predictor(predictor_spec, cfg, seed=seed))
     frames = _Frames()
@@ -65,4 +73,4 @@ def render_episode(planner_name: str, predictor_spec: str, seed: int, out: Path,
     return save_gif(images, out, fps=1.0 / cfg.dt)
 
 
-__all__ = ["render_episode"]
+__all__ = ["NoRendererError", "render_episode"]

@@ -1,21 +1,49 @@
-"""An empty straight road with one pedestrian that always crosses in front of the ego.
+"""An empty one-lane road with one pedestrian that always crosses in front of the ego.
 
-The pedestrian waits on the right sidewalk at a seed-dependent x, starts crossing at
+The pedestrian waits beside the right kerb at a seed-dependent x, starts crossing at
 ``start_time`` and walks straight across at ``walk_speed``. Everything a capo scenario needs
-is here: train/test configurations, a batched simulation, the road for the planners, the
-oracle (the crossing is deterministic given the state), and a gymnasium-free setup.
+is here and nothing is borrowed from the built-in scenario: its own road geometry (the lane
+centred on y = 0, so the right kerb is at y = -lane_width / 2), train/test configurations, a
+batched simulation, the road for the planners and for the learned predictors, the oracle (the
+crossing is deterministic given the state), no renderer and no gymnasium environment. See
+docs/scenarios.md for the protocol it implements.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import torch
 from torch import Tensor
 
-from scenarios.base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, Scenario, check_split
-from scenarios.jaywalk.geometry import RoadGeometry
+from scenarios.base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, RoadLayout, Scenario, check_split
+
+
+@dataclass(frozen=True)
+class CrossingGeometry:
+    """A straight one-lane road along +x, the ego's lane centred on y = 0."""
+
+    lane_width: float = 3.5  # [m]
+    route_length: float = 120.0  # [m] the ego succeeds after this distance
+    ego_length: float = 4.5  # [m]
+    ego_width: float = 1.8  # [m]
+    pedestrian_radius: float = 0.3  # [m]
+    speed_limit: float = 15.0  # [m/s]
+    dt: float = 0.1  # [s]
+
+    @property
+    def y_kerb_right(self) -> float:
+        return -0.5 * self.lane_width  # [m]
+
+    @property
+    def y_kerb_left(self) -> float:
+        return 0.5 * self.lane_width  # [m]
+
+    @property
+    def ego_band(self) -> tuple[float, float]:
+        """Lateral extent of the ego footprint, [m]."""
+        return -0.5 * self.ego_width, 0.5 * self.ego_width
 
 
 @dataclass
@@ -40,10 +68,13 @@ class CrossingState:
 
 @dataclass(frozen=True)
 class CrossingConfig:
-    geometry: RoadGeometry = field(default_factory=lambda: RoadGeometry(route_length=120.0))
+    scenario: ClassVar[str] = "crossing_demo"
+    scenario_version: ClassVar[int] = 1
+
+    geometry: CrossingGeometry = field(default_factory=CrossingGeometry)
     split: str = "train"
-    past_steps: int = 10  # [steps]
-    future_steps: int = 30  # [steps]
+    past_steps: int = 8  # [steps]
+    future_steps: int = 20  # [steps]
     accel_min: float = -9.0  # [m/s^2]
     accel_max: float = 4.0  # [m/s^2]
     max_time: float = 30.0  # [s]
@@ -58,15 +89,19 @@ class CrossingConfig:
 
     @property
     def lane_center(self) -> float:
-        return self.geometry.ego_lane_center
+        return 0.0  # [m]
 
     def simulation(self, seeds: Sequence[int]) -> CrossingSim:
         return CrossingSim(self, seeds)
 
     def road(self) -> dict[str, float]:
         g = self.geometry
-        return {"lane_center": g.ego_lane_center, "ego_length": g.ego_length, "ego_width": g.ego_width,
+        return {"lane_center": self.lane_center, "ego_length": g.ego_length, "ego_width": g.ego_width,
                 "agent_radius": g.pedestrian_radius, "speed_limit": g.speed_limit, "dt": g.dt}
+
+    def road_layout(self) -> RoadLayout:
+        g = self.geometry  # no landmarks along the road
+        return RoadLayout(y_curb_right=g.y_kerb_right, y_curb_left=g.y_kerb_left)
 
     def oracle_sample(self, state: CrossingState, mask: Tensor, k: int, generator: torch.Generator) -> Tensor:
         steps, s = [], state
@@ -83,8 +118,8 @@ class CrossingSim:
     def __init__(self, cfg: CrossingConfig, seeds: Sequence[int]) -> None:
         self.cfg, n, g = cfg, len(seeds), cfg.geometry
         x = torch.tensor([cfg.crossing_x + float(s % 21) for s in seeds])
-        pos = torch.stack([x, torch.full_like(x, g.y_curb_right - 1.0)], dim=-1)[:, None]
-        self.state = CrossingState(pos, torch.zeros(n), cfg.start_time, cfg.walk_speed, g.y_curb_left + 1.0)
+        pos = torch.stack([x, torch.full_like(x, g.y_kerb_right - 1.0)], dim=-1)[:, None]
+        self.state = CrossingState(pos, torch.zeros(n), cfg.start_time, cfg.walk_speed, g.y_kerb_left + 1.0)
         self.history = [pos] * cfg.past_steps
         self.t = 0
         self.x, self.v, self.a = torch.zeros(n), torch.full((n,), g.speed_limit), torch.zeros(n)
@@ -97,9 +132,9 @@ class CrossingSim:
         return self.outcome == RUNNING
 
     def observe(self) -> Observation:
-        p, g = self.cfg.past_steps, self.cfg.geometry
+        p = self.cfg.past_steps
         ego_x = torch.stack(self.ego_history[-p:], dim=1)
-        ego_past = torch.stack([ego_x, torch.full_like(ego_x, g.ego_lane_center)], dim=-1)
+        ego_past = torch.stack([ego_x, torch.full_like(ego_x, self.cfg.lane_center)], dim=-1)
         rel = self.state.pos[..., 0] - self.x[:, None]
         mask = (rel >= 0.0) & (rel <= self.cfg.observe_ahead)
         return Observation(torch.stack([self.x, self.v, self.a], dim=-1), ego_past,
