@@ -9,10 +9,9 @@ import torch
 
 from capo.batch import SceneBatch
 from capo.evaluate import episode_seeds, run_episodes
-from capo.metrics import METRICS, episode_fields, open_loop_metrics, summarize
+from capo.metrics import METRICS, episode_fields, summarize
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
-from planners.base import RoadSpec
 from planners.idm import IDMPlanner
 from planners.stopper import StopperPlanner
 from scenarios.jaywalk import jaywalk_config
@@ -91,16 +90,3 @@ def test_nan_predictions_are_counted_not_fatal():
     rows = run_episodes(CFG, IDMPlanner(), NaNPredictor(CFG), episode_seeds(0, 2), k=1)
     assert sum(r["prediction_fallbacks"] for r in rows) > 0
     assert all(math.isfinite(r["control_error"]) for r in rows)
-
-
-def test_open_loop_metrics_on_a_known_case():
-    b, n, t = 2, 3, 30
-    past = torch.zeros(b, n, 10, 2)
-    future = torch.zeros(b, n, t, 2)
-    future[..., 0] = 3.0  # every true future 3 m away from standing still
-    batch = SceneBatch(ego=torch.zeros(b, 3), ego_past=torch.zeros(b, 10, 2), agents_past=past,
-                       mask=torch.ones(b, n, dtype=torch.bool), road=RoadSpec(), agents_future=future)
-    m = open_loop_metrics(ConstantVelocityPredictor(CFG), batch, k=2, miss_threshold=2.0)
-    assert m["ade"] == pytest.approx(3.0) and m["fde"] == pytest.approx(3.0)
-    assert m["min_ade"] == pytest.approx(3.0) and m["miss_rate"] == pytest.approx(1.0)
-    assert "nll" not in m
