@@ -11,9 +11,10 @@ and the planner's wall time per step. The row's metric fields are those of
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Callable, Protocol, Sequence
 
 import torch
@@ -22,13 +23,23 @@ from torch import Tensor
 from capo.batch import SceneBatch
 from capo.metrics import EpisodeRecord, episode_row
 from capo.predictors.base import Predictor, check_futures
-from planners.base import Planner, PlannerInput, RoadSpec, as_planner
+from planners.base import BUILTIN_CONTROL_RANGE, Planner, PlannerInput, RoadSpec, as_planner
 from scenarios.base import OUTCOME_NAMES, Observation, ScenarioConfig, Simulation
+
+log = logging.getLogger("capo")
 
 
 def road_spec(cfg: ScenarioConfig) -> RoadSpec:
-    """The planners' view of the scenario's road."""
-    return RoadSpec(**cfg.road())
+    """The planners' view of the scenario's road: ``cfg.road()`` must give every ``RoadSpec`` field, no other."""
+    road = dict(cfg.road())
+    known = [f.name for f in fields(RoadSpec)]
+    missing, unknown = [k for k in known if k not in road], sorted(set(road) - set(known))
+    if missing or unknown:
+        parts = ([f"lacks {', '.join(missing)}"] if missing else []) + ([f"has unknown {', '.join(unknown)}"]
+                                                                       if unknown else [])
+        raise ValueError(f"{type(cfg).__name__}.road() {' and '.join(parts)}; it gives the planners.base.RoadSpec "
+                         f"fields {', '.join(known)}")
+    return RoadSpec(**road)
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
@@ -57,13 +68,49 @@ class SafePlan:
     control: Tensor  # [B] m/s^2, as applied
     raw: Tensor  # [B] planner output (NaN where it raised)
     fallback: Tensor  # [B] bool
+    out_of_bounds: Tensor | None = None  # [B] bool, a finite control outside the bounds
+
+
+@dataclass
+class BoundsTally:
+    """Finite planner controls that fell outside the scenario's control bounds, over a run."""
+
+    outside: int = 0  # controls outside the bounds
+    total: int = 0  # controls planned
+    lowest: float = float("inf")  # [m/s^2] of those outside
+    highest: float = float("-inf")  # [m/s^2]
+
+    def add(self, plan: SafePlan) -> None:
+        assert plan.out_of_bounds is not None
+        self.total += int(plan.raw.numel())
+        if plan.out_of_bounds.any():
+            outside = plan.raw[plan.out_of_bounds]
+            self.outside += int(outside.numel())
+            self.lowest = min(self.lowest, float(outside.min()))
+            self.highest = max(self.highest, float(outside.max()))
+
+    def warning(self, planner: Planner, bounds: tuple[float, float]) -> str | None:
+        """The message telling a scenario author that the bounds cut the planner's range (None if they did not)."""
+        if not self.outside:
+            return None
+        try:
+            name = as_planner(planner).spec()["name"]
+        except NotImplementedError:
+            name = type(planner).__name__
+        lo, hi = BUILTIN_CONTROL_RANGE
+        return (f"planner {name!r}: {self.outside} of {self.total} controls ({self.lowest:.2f} to "
+                f"{self.highest:.2f} m/s^2) lay outside the scenario's control bounds [accel_min, accel_max] = "
+                f"[{bounds[0]:g}, {bounds[1]:g}] m/s^2 and were replaced by accel_min and counted as planner "
+                f"fallbacks; the built-in planners output within [{lo:g}, {hi:g}] m/s^2, so a scenario for them "
+                f"needs accel_min <= {lo:g} and accel_max >= {hi:g} (docs/scenarios.md)")
 
 
 def safe_plan(planner: Planner, inp: PlannerInput, bounds: tuple[float, float], brake: float) -> SafePlan:
     """Run the planner; an exception, a NaN or a control outside ``bounds`` becomes ``brake``.
 
     Scenes the planner answered with its own fallback (``Planner.plan_report``, e.g. a
-    failed solve) are flagged too; their control is the planner's.
+    failed solve) are flagged too; their control is the planner's. ``out_of_bounds`` marks
+    the finite controls outside ``bounds`` (a scenario whose bounds cut the planner's range).
     """
     b = inp.batch_size
     internal = torch.zeros(b, dtype=torch.bool)
@@ -75,9 +122,11 @@ def safe_plan(planner: Planner, inp: PlannerInput, bounds: tuple[float, float], 
     except Exception:  # noqa: BLE001 - a planner bug must not end the evaluation; it is counted
         raw = torch.full((b,), float("nan"))
     lo, hi = bounds
-    invalid = ~torch.isfinite(raw) | (raw < lo - 1e-6) | (raw > hi + 1e-6)
+    finite = torch.isfinite(raw)
+    outside = finite & ((raw < lo - 1e-6) | (raw > hi + 1e-6))
+    invalid = ~finite | outside
     control = torch.where(invalid, brake, raw)
-    return SafePlan(control=control, raw=raw, fallback=invalid | internal)
+    return SafePlan(control=control, raw=raw, fallback=invalid | internal, out_of_bounds=outside)
 
 
 @dataclass
@@ -168,6 +217,7 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     if control_error_every < 1:
         raise ValueError(f"control_error_every must be >= 1 step, got {control_error_every}")
     bounds, brake = (cfg.accel_min, cfg.accel_max), cfg.accel_min
+    tally = BoundsTally()
     pending: deque[_Pending] = deque()
     prev_a = torch.zeros(n)
 
@@ -175,7 +225,7 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
         while pending and pending[0].t + horizon <= ready_before:
             item = pending.popleft()
             _score(item, sim.realised_futures(item.t)[item.idx], planner, bounds, brake, acc,
-                   control=item.t % control_error_every == 0)
+                   control=item.t % control_error_every == 0, tally=tally)
 
     while sim.active.any():
         idx = sim.active.nonzero().squeeze(1)
@@ -196,6 +246,7 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
         t0 = time.perf_counter()
         plan = safe_plan(planner, inp, bounds, brake)
         planner_s = (time.perf_counter() - t0) / len(idx)
+        tally.add(plan)
         acc.planner_s[idx] += planner_s
         acc.planner_fallbacks[idx] += plan.fallback.double()
         pending.append(_Pending(t=sim.t, idx=idx, inp=inp, control=plan.control))
@@ -219,13 +270,16 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     flush(sim.t)
     if recorder is not None:
         recorder.finish(sim)
+    message = tally.warning(planner, bounds)
+    if message is not None:
+        log.warning(message)
 
     return [episode_row(acc.record(e, int(seeds[e]), OUTCOME_NAMES[int(sim.outcome[e])], float(sim.x[e])))
             for e in range(n)]
 
 
 def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[float, float], brake: float,
-           acc: _Accumulator, control: bool = True) -> None:
+           acc: _Accumulator, control: bool = True, tally: BoundsTally | None = None) -> None:
     """ADE/FDE of the predictions of one step and (``control``) the control error against the realised futures."""
     inp, mask = item.inp, item.inp.mask
     err = (inp.futures - realised[:, :, None]).norm(dim=-1)  # [A, N, K, T]
@@ -242,6 +296,9 @@ def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[flo
     if not control:
         return
     true_inp = PlannerInput(ego=inp.ego, agents=inp.agents, futures=realised[:, :, None], mask=mask, road=inp.road)
-    u_true = safe_plan(planner, true_inp, bounds, brake).control
+    plan = safe_plan(planner, true_inp, bounds, brake)
+    if tally is not None:
+        tally.add(plan)
+    u_true = plan.control
     acc.control_error[item.idx] += (item.control - u_true).abs().double()
     acc.control_steps[item.idx] += 1

@@ -21,21 +21,32 @@ from typing import Any, Callable, ClassVar
 import torch
 from torch import Tensor
 
-__all__ = ["NO_CONFLICT", "PlanReport", "Planner", "PlannerInput", "PlannerStats", "PluginPlanner", "RoadSpec",
-           "as_planner", "closest_conflict", "conflict_gaps", "describe"]
+__all__ = ["BUILTIN_CONTROL_RANGE", "NO_CONFLICT", "PlanReport", "Planner", "PlannerInput", "PlannerStats",
+           "PluginPlanner", "RoadSpec", "as_planner", "closest_conflict", "conflict_gaps", "describe"]
 
 NO_CONFLICT = 1.0e4  # [m] gap reported when nothing is in the ego's path
+# [m/s^2] the controls of the built-in planners with their default options lie in this range (idm
+# [-6, 2], stopper [-8, 1.5], mpc [-8, 2]); a scenario whose [accel_min, accel_max] cuts it turns
+# their controls outside its bounds into fallbacks (capo.evaluate warns when that happens)
+BUILTIN_CONTROL_RANGE = (-8.0, 2.0)
 
 
 @dataclass(frozen=True)
 class RoadSpec:
-    """What a planner knows about the road and the ego vehicle."""
+    """What a planner knows about the road and the ego vehicle (a scenario's ``road()`` gives every field).
+
+    The ego drives along ``y = lane_center`` towards +x; an agent conflicts with it when its disc
+    of ``agent_radius`` overlaps the ego's band ``lane_center +- ego_width / 2`` (plus the
+    planner's lateral margin: :meth:`band`) ahead of the front bumper. ``speed_limit`` is the
+    speed the planners cruise at on a free road; ``dt`` is the step of the futures they are given.
+    The defaults are the jaywalking scenario's.
+    """
 
     lane_center: float = 1.75  # [m] y of the ego lane centre
     ego_length: float = 4.5  # [m] front bumper to rear bumper
     ego_width: float = 1.8  # [m]
     agent_radius: float = 0.3  # [m] radius of an agent's disc
-    speed_limit: float = 20.1168  # [m/s]
+    speed_limit: float = 20.1168  # [m/s] cruise speed on a free road
     dt: float = 0.1  # [s] step of the predicted futures
 
     def band(self, lateral_margin: float) -> tuple[float, float]:

@@ -12,6 +12,7 @@ from capo.evaluate import episode_seeds, run_episodes
 from capo.metrics import METRICS, episode_fields, summarize
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
+from planners.base import RoadSpec
 from planners.idm import IDMPlanner
 from planners.stopper import StopperPlanner
 from scenarios.jaywalk import jaywalk_config
@@ -90,3 +91,48 @@ def test_nan_predictions_are_counted_not_fatal():
     rows = run_episodes(CFG, IDMPlanner(), NaNPredictor(CFG), episode_seeds(0, 2), k=1)
     assert sum(r["prediction_fallbacks"] for r in rows) > 0
     assert all(math.isfinite(r["control_error"]) for r in rows)
+
+
+def test_builtin_control_range_is_the_union_of_the_builtin_planners_ranges():
+    from planners.base import BUILTIN_CONTROL_RANGE
+    from planners.idm import IDMConfig
+    from planners.mpc import MPCConfig
+    from planners.stopper import StopperConfig
+
+    idm, stopper, mpc = IDMConfig(), StopperConfig(), MPCConfig()
+    ranges = [(-idm.max_brake, idm.max_accel), (-stopper.max_brake, stopper.cruise_accel), (mpc.a_min, mpc.a_max)]
+    assert BUILTIN_CONTROL_RANGE == (min(lo for lo, _ in ranges), max(hi for _, hi in ranges))
+    assert CFG.accel_min <= BUILTIN_CONTROL_RANGE[0] and CFG.accel_max >= BUILTIN_CONTROL_RANGE[1]
+
+
+def test_control_bounds_that_cut_the_planners_range_are_reported(caplog):
+    """jaywalk with accel_min = -6: the stopper's -8 m/s^2 stops become fallbacks, and a warning says so."""
+    seeds = episode_seeds(0, 3)
+    with caplog.at_level("WARNING", logger="capo"):
+        run_episodes(CFG, StopperPlanner(), ConstantVelocityPredictor(CFG), seeds[:1], k=1)
+    assert not caplog.records
+    cut = jaywalk_config("test", max_time=8.0, accel_min=-6.0)
+    with caplog.at_level("WARNING", logger="capo"):
+        rows = run_episodes(cut, StopperPlanner(), ConstantVelocityPredictor(cut), seeds, k=1)
+    assert sum(r["planner_fallbacks"] for r in rows) > 0
+    (record,) = caplog.records
+    message = record.getMessage()
+    assert "planner 'stopper'" in message and "[-6, 4]" in message and "-8.00 to -8.00" in message
+    assert "accel_min <= -8" in message and "accel_max >= 2" in message
+
+
+def test_road_must_give_every_roadspec_field():
+    from dataclasses import dataclass
+
+    from capo.evaluate import road_spec
+
+    assert road_spec(CFG) == RoadSpec(**CFG.road())
+
+    @dataclass(frozen=True)
+    class Partial:
+        def road(self) -> dict[str, float]:
+            return {"lane_center": 0.0, "width": 3.0}
+
+    with pytest.raises(ValueError, match=r"lacks ego_length, ego_width, agent_radius, speed_limit, dt and has "
+                                         r"unknown width"):
+        road_spec(Partial())
