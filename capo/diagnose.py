@@ -60,7 +60,8 @@ import hashlib
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,7 @@ from capo.batch import SceneBatch
 from capo.counterfactual import counterfactual_weights
 from capo.data import AGENT_FIELDS, FIELDS, CollectConfig, FrameDataset, FrameRecorder, load_or_collect, pad_cat
 from capo.evaluate import road_spec, run_episodes
+from capo.metrics import FieldInfo, field_info, record_fields
 from capo.predictors.base import Predictor, check_futures
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.predictors.oracle import OraclePredictor
@@ -79,14 +81,84 @@ from capo.seeds import episode_list
 from planners.base import Planner, as_planner
 from scenarios.base import ScenarioConfig
 
-__all__ = ["KEYS", "COUNT_KEYS", "DiagnoseConfig", "DiagnosticFrames", "diagnose", "diagnostic_frames",
-           "record_frames", "oracle_weights", "fitted_constant_velocity", "diagnose_model", "run_diagnose",
-           "diagnosis_json", "format_diagnosis"]
+__all__ = ["KEYS", "COUNT_KEYS", "DiagnosticMetrics", "DiagnoseConfig", "DiagnosticFrames", "diagnose",
+           "diagnostic_frames", "record_frames", "oracle_weights", "fitted_constant_velocity", "diagnose_model",
+           "run_diagnose", "diagnosis_json", "format_diagnosis"]
 
 FORMAT_VERSION = 1
+_NAN = float("nan")
+
+
+def _metric(label: str, unit: str, digits: int, latex: str | None = None, doc: str = "") -> Any:
+    """A :class:`DiagnosticMetrics` metric field (a grid column): lower is better, NaN when undefined."""
+    return field_info(label, default=_NAN, latex=latex, unit=unit, scale=100.0 if unit == "%" else 1.0,
+                      digits=digits, higher_is_better=False, metadata={"metric": True}, doc=doc)
+
+
+def _count(label: str, default: float, doc: str) -> Any:
+    """A :class:`DiagnosticMetrics` count field (how the diagnosis was made; no direction)."""
+    return field_info(label, default=default, digits=0, metadata={"metric": False}, doc=doc)
+
+
+@dataclass(frozen=True)
+class DiagnosticMetrics:
+    """What :func:`diagnose` gives for one predictor (the module docstring defines each value).
+
+    The metric fields (:meth:`metrics`, keys :data:`KEYS`; the grid's diagnostic columns) are
+    all lower-is-better; then the counts (:data:`COUNT_KEYS`). Each field declares its display
+    info (:class:`capo.metrics.FieldInfo`: label, LaTeX, unit, decimals, direction; a ``%``
+    rate is stored as a fraction and shown x 100). :meth:`as_dict` is the stored JSON form
+    (the store's ``diagnostics``, NaN there as null), :meth:`from_dict` reads it back.
+    """
+
+    nll: float = _metric("NLL", "nats", 2, doc="mean -log q(y | x) per valid agent; NaN without a likelihood")
+    ade: float = _metric("ADE", "m", 2, doc="mean displacement of one sample per agent")
+    fde: float = _metric("FDE", "m", 2, doc="final displacement of one sample per agent")
+    min_ade: float = _metric("minADE10", "m", 2, latex=r"minADE$_{10}$", doc="the best of 10 samples' ADE")
+    phantom_brake_rate: float = _metric("Phantom brake", "%", 1,
+                                        doc="share of frames whose plan from a sample brakes >= 1 m/s^2 harder "
+                                            "than from the true futures")
+    missed_brake_rate: float = _metric("Missed brake", "%", 1,
+                                       doc="share of frames whose plan from the true futures brakes >= 1 m/s^2 "
+                                           "harder than from a sample")
+    weighted_nll: float = _metric("w-NLL", "nats", 2, latex=r"$w$-NLL",
+                                  doc="NLL weighted by the oracle's counterfactual control weights")
+    weighted_ade: float = _metric("w-ADE", "m", 2, latex=r"$w$-ADE",
+                                  doc="ADE weighted by the oracle's counterfactual control weights")
+    frames: int = _count("Frames", 0, "diagnostic frames scored")
+    agents: int = _count("Agents", 0, "valid agents over the frames")
+    zero_weight_frames: float = _count("Zero-weight frames", _NAN, "share of frames whose weights are all zero")
+    plan_failures: int = _count("Plan failures", 0, "frames left out of the rates for a non-finite plan")
+    prediction_fallbacks: int = _count("Prediction fallbacks", 0,
+                                       "non-finite predicted agents replaced by standing still (per draw)")
+
+    @classmethod
+    def fields_info(cls) -> tuple[FieldInfo, ...]:
+        """Display info of every field, metrics first, then the counts."""
+        return record_fields(cls)
+
+    @classmethod
+    def metrics(cls) -> tuple[FieldInfo, ...]:
+        """Display info of the metric fields (the grid's diagnostic columns), in order."""
+        return tuple(f for f in cls.fields_info() if f.key in KEYS)
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The stored JSON form: every field by name."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, row: Mapping[str, Any]) -> DiagnosticMetrics:
+        """The record of a stored form (null -> NaN); an unknown key is a ``ValueError`` naming it."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(row) - set(known))
+        if unknown:
+            raise ValueError(f"unknown diagnostic field {unknown[0]!r}; known: {', '.join(known)}")
+        return cls(**{k: _NAN if v is None else v for k, v in row.items()})
+
+
 # The metrics every diagnosis reports (grid columns), then its counts.
-KEYS = ("nll", "ade", "fde", "min_ade", "phantom_brake_rate", "missed_brake_rate", "weighted_nll", "weighted_ade")
-COUNT_KEYS = ("frames", "agents", "zero_weight_frames", "plan_failures", "prediction_fallbacks")
+KEYS = tuple(f.name for f in fields(DiagnosticMetrics) if f.metadata["metric"])
+COUNT_KEYS = tuple(f.name for f in fields(DiagnosticMetrics) if not f.metadata["metric"])
 
 
 @dataclass(frozen=True)
@@ -319,8 +391,8 @@ def _draw(predictor: Predictor, batch: SceneBatch, k: int, stored: Tensor | None
 
 @torch.no_grad()
 def diagnose(planner: Planner, predictor: Predictor, frames: DiagnosticFrames, k_min_ade: int = 10, seed: int = 0,
-             k_plan: int = 1, brake_margin: float = 1.0, chunk: int = 256) -> dict[str, float]:
-    """Score ``predictor`` on ``frames``: the :data:`KEYS` metrics plus :data:`COUNT_KEYS` (module docstring).
+             k_plan: int = 1, brake_margin: float = 1.0, chunk: int = 256) -> DiagnosticMetrics:
+    """Score ``predictor`` on ``frames``: its :class:`DiagnosticMetrics` (module docstring).
 
     ``planner`` plans the phantom / missed brake comparisons; the weighted metrics use
     ``frames.weights`` (the recording planner's, see :class:`DiagnosticFrames`). An
@@ -387,21 +459,21 @@ def diagnose(planner: Planner, predictor: Predictor, frames: DiagnosticFrames, k
     agents, rated = counts["agents"], counts["rated"]
     per_agent = lambda key: sums[key] / agents if agents else nan  # noqa: E731
     weighted = lambda key: sums[key] / sums["w"] if sums["w"] > 0 else nan  # noqa: E731
-    return {
-        "nll": per_agent("nll") if likelihood else nan,
-        "ade": per_agent("ade"),
-        "fde": per_agent("fde"),
-        "min_ade": per_agent("min_ade"),
-        "phantom_brake_rate": counts["phantom"] / rated if rated else nan,
-        "missed_brake_rate": counts["missed"] / rated if rated else nan,
-        "weighted_nll": weighted("w_nll") if likelihood else nan,
-        "weighted_ade": weighted("w_ade"),
-        "frames": len(frames),
-        "agents": agents,
-        "zero_weight_frames": counts["zero_weight"] / len(frames) if len(frames) else nan,
-        "plan_failures": counts["plan_failures"],
-        "prediction_fallbacks": counts["fallbacks"],
-    }
+    return DiagnosticMetrics(
+        nll=per_agent("nll") if likelihood else nan,
+        ade=per_agent("ade"),
+        fde=per_agent("fde"),
+        min_ade=per_agent("min_ade"),
+        phantom_brake_rate=counts["phantom"] / rated if rated else nan,
+        missed_brake_rate=counts["missed"] / rated if rated else nan,
+        weighted_nll=weighted("w_nll") if likelihood else nan,
+        weighted_ade=weighted("w_ade"),
+        frames=len(frames),
+        agents=agents,
+        zero_weight_frames=counts["zero_weight"] / len(frames) if len(frames) else nan,
+        plan_failures=counts["plan_failures"],
+        prediction_fallbacks=counts["fallbacks"],
+    )
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -410,14 +482,14 @@ def diagnose(planner: Planner, predictor: Predictor, frames: DiagnosticFrames, k
 def diagnose_model(planner: Planner, planner_spec: dict[str, Any], model: Predictor, scenario: str = "jaywalk",
                    root: Path | str = "capo-results", n_frames: int = 200, seed: int = 0,
                    collect: CollectConfig | None = None, diag: DiagnoseConfig | None = None,
-                   k_min_ade: int = 10) -> dict[str, float]:
+                   k_min_ade: int = 10) -> DiagnosticMetrics:
     """The diagnosis of one model for one planner (a grid cell's diagnostic columns).
 
     Frames: :func:`diagnostic_frames` of ``scenario``'s test config, cached in
     ``root/diagnose`` and shared by every model of the planner. An unfitted
     :class:`ConstantVelocityPredictor` is first fitted on the planner's training data
     (:func:`fitted_constant_velocity`, ``root/datasets``, ``collect``). Returns
-    :func:`diagnose`'s dict.
+    :func:`diagnose`'s record.
     """
     from capo.scenarios import scenario_config
 
@@ -433,7 +505,7 @@ def diagnose_model(planner: Planner, planner_spec: dict[str, Any], model: Predic
 
 def run_diagnose(planner: str, predictor: str, frames: int = 200, seed: int = 0, scenario: str = "jaywalk",
                  root: Path | str = "capo-results", collect: CollectConfig | None = None,
-                 k_min_ade: int = 10, diag: DiagnoseConfig | None = None) -> dict[str, float]:
+                 k_min_ade: int = 10, diag: DiagnoseConfig | None = None) -> DiagnosticMetrics:
     """``capo diagnose``: score ``predictor`` (a registered name or a checkpoint) for ``planner`` (a registered name).
 
     :func:`diagnose_model` with the planner built by name: frames cached in
@@ -450,17 +522,19 @@ def run_diagnose(planner: str, predictor: str, frames: int = 200, seed: int = 0,
                           diag=diag, k_min_ade=k_min_ade)
 
 
-def diagnosis_json(result: dict[str, float]) -> str:
+def diagnosis_json(result: DiagnosticMetrics) -> str:
     """``result`` as strict JSON (NaN -> null), for ``capo diagnose --json``."""
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()}
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.as_dict().items()}
     return json.dumps(clean, indent=2)
 
 
-def format_diagnosis(planner: str, predictor: str, result: dict[str, float]) -> str:
-    """One line per key, for ``capo diagnose`` without ``--json``."""
-    lines = [f"planner={planner} predictor={predictor} frames={result['frames']} agents={result['agents']}"]
-    for key in KEYS + COUNT_KEYS[2:]:
-        value = result[key]
+def format_diagnosis(planner: str, predictor: str, result: DiagnosticMetrics) -> str:
+    """One line per field after frames and agents (key, value, unit), for ``capo diagnose`` without ``--json``."""
+    lines = [f"planner={planner} predictor={predictor} frames={result.frames} agents={result.agents}"]
+    for info in result.fields_info():
+        if info.key in ("frames", "agents"):
+            continue
+        value = getattr(result, info.key)
         text = "nan" if isinstance(value, float) and math.isnan(value) else f"{value:.4g}"
-        lines.append(f"  {key:<22}{text:>10}")
+        lines.append(f"  {info.key:<22}{text:>10}  {info.unit}".rstrip())
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Metrics: one table of every closed-loop metric, and the open-loop prediction metrics (Table I).
+"""Metrics: one table of every closed-loop metric, and the display info of typed record fields.
 
 :data:`METRICS` is the single definition of the closed-loop metrics: each
 :class:`Metric` says its name, titles, unit, preferred direction, how episodes
@@ -11,19 +11,22 @@ it, so adding a metric is one :meth:`MetricTable.register` call (or one entry in
 
     METRICS.register(Metric("min_speed", "Min speed (m/s)", "mean", higher_is_better=True, unit="m/s",
                             per_episode=lambda ep: float(ep.trace["speed"].min())))
+
+:class:`FieldInfo` is how one field of a typed record between stages is shown (the
+training log's :class:`capo.train.EpochRecord`, the open-loop
+:class:`capo.diagnose.DiagnosticMetrics`): each record declares it once per field, and the
+terminal, the report and TensorBoard read it from there (:func:`record_fields`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import torch
 from torch import Tensor
-
-from capo.batch import SceneBatch
 
 Aggregate = Literal["rate", "count", "mean", "sum"]
 AGGREGATES = ("rate", "count", "mean", "sum")
@@ -314,30 +317,61 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> dict[str, float | int]:
     return out
 
 
-@torch.no_grad()
-def open_loop_metrics(predictor: Any, batch: SceneBatch, k: int = 10, miss_threshold: float = 2.0) -> dict[str, float]:
-    """Table I metrics over the masked agents of a batch with recorded futures.
+# ----------------------------------------------------------------------------- typed record fields
 
-    ADE/FDE average over the K samples; minADE/minFDE take the best sample; miss rate
-    is the share of samples whose final point is farther than ``miss_threshold`` (m);
-    NLL (nats per agent) where the predictor has a likelihood.
+@dataclass(frozen=True)
+class FieldInfo:
+    """How one field of a typed record is shown.
+
+    ``key``: the field's name, also its key in the record's stored JSON form. ``label``: the
+    words printed in a table (``latex``: the same in LaTeX, None escapes ``label``; ``short``:
+    a narrow header, e.g. a terminal column, None uses ``label``). ``unit``: the physical unit
+    of the stored value ("" for a count or a ratio; "%" for a share stored as a fraction,
+    printed ``scale`` = 100 times with a ``%``). ``digits``: decimals when printed in a table;
+    ``fmt``: the format spec of the terminal (width included, ``"d"`` for an integer; None:
+    ``digits`` decimals). ``higher_is_better``: the preferred direction (None: none, e.g. a
+    count or a setting). ``doc``: one line on what it is.
     """
-    if batch.agents_future is None:
-        raise ValueError("open-loop metrics need batch.agents_future")
-    mask = batch.mask
-    if not mask.any():
-        raise ValueError("the batch has no valid agent")
-    samples = predictor.sample(batch, k)  # [B, N, K, T, 2]
-    err = (samples - batch.agents_future[:, :, None]).norm(dim=-1)  # [B, N, K, T]
-    ade_k, fde_k = err.mean(dim=-1), err[..., -1]
-    sel = lambda x: x[mask]  # noqa: E731
-    out = {
-        "ade": sel(ade_k.mean(-1)).mean().item(),
-        "fde": sel(fde_k.mean(-1)).mean().item(),
-        "min_ade": sel(ade_k.min(-1).values).mean().item(),
-        "min_fde": sel(fde_k.min(-1).values).mean().item(),
-        "miss_rate": sel((fde_k > miss_threshold).float().mean(-1)).mean().item(),
-    }
-    if getattr(predictor, "has_likelihood", False):
-        out["nll"] = -sel(predictor.log_prob(batch)).mean().item()
-    return out
+
+    key: str
+    label: str
+    latex: str | None = None
+    short: str | None = None
+    unit: str = ""
+    scale: float = 1.0
+    digits: int = 2
+    fmt: str | None = None
+    higher_is_better: bool | None = None
+    doc: str = ""
+
+    @property
+    def header(self) -> str:
+        """The narrow header (``short``, else ``label``)."""
+        return self.short or self.label
+
+    def format(self, value: float | int | None) -> str:
+        """One stored value as printed (``fmt``, else ``digits`` decimals of ``scale`` x value, ``%`` for a
+        share); ``n/a`` for a missing or NaN value."""
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            return "n/a"
+        if self.fmt is not None:
+            return format(int(value) if self.fmt.endswith("d") else float(value), self.fmt)
+        text = f"{self.scale * float(value):.{self.digits}f}"
+        return text + "%" if self.unit == "%" else text
+
+
+def field_info(label: str, *, default: Any = dataclasses.MISSING, default_factory: Any = dataclasses.MISSING,
+               metadata: Mapping[str, Any] | None = None, **info: Any) -> Any:
+    """A dataclass field whose display info is ``FieldInfo(<its name>, label, **info)``.
+
+    ``default`` / ``default_factory`` as in :func:`dataclasses.field` (neither: a required field);
+    ``metadata``: entries a record needs for itself, kept beside the info.
+    """
+    return dataclasses.field(default=default, default_factory=default_factory,
+                             metadata={"info": FieldInfo("", label, **info), **(metadata or {})})
+
+
+def record_fields(record_type: type) -> tuple[FieldInfo, ...]:
+    """The :class:`FieldInfo` of every field of a record dataclass declared with :func:`field_info`, in order."""
+    return tuple(dataclasses.replace(f.metadata["info"], key=f.name) for f in dataclasses.fields(record_type)
+                 if "info" in f.metadata)

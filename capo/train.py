@@ -25,6 +25,9 @@ Determinism: for a given seed on a given machine two runs give identical paramet
 (``torch.manual_seed``, a ``torch.Generator`` for shuffling, a forked RNG for held-out
 scoring, ``torch.use_deterministic_algorithms(True, warn_only=True)`` while training).
 Agent slots masked in every scene of a batch are dropped before the objective sees it.
+
+Each scoring gives one :class:`EpochRecord` (the training log's row, with its display info
+per field); :class:`TensorBoardLog` writes records as TensorBoard scalars.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ import contextlib
 import copy
 import math
 import time
-from dataclasses import dataclass, field, replace
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any, Callable, Iterator, Literal
 
 import torch
@@ -41,12 +46,10 @@ from torch import Tensor, nn
 
 from capo.batch import SceneBatch
 from capo.data import FrameDataset
-from capo.objectives.base import Objective, RawWeights, epoch_weight_terms
+from capo.metrics import FieldInfo, field_info, record_fields
+from capo.objectives.base import LossResult, Objective, WeightCache, epoch_weight_terms
 
 _HELDOUT_SEED_OFFSET = 7919  # the held-out RNG stream differs from the training one
-_AVERAGED = ("loss", "nll", "w_mean", "w_max", "w_zero_frac", "control_error", "ego_nll", "unique_frac",
-             "w_ess", "w_all_zero", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n", "weights_reused")
-_OF_PLANNER_CALLS = ("unique_frac",)  # averaged over the batches that called the planner (absent when reused)
 
 
 @dataclass(frozen=True)
@@ -109,12 +112,195 @@ class TrainConfig:
         return text
 
 
+def _field(label: str, group: str, averaged: str | None = None, **info: Any) -> Any:
+    """An :class:`EpochRecord` field, None when not recorded.
+
+    ``group``: its TensorBoard section; ``averaged``: how :func:`train` fills it from the batches'
+    terms: ``"steps"`` (mean over the applied steps since the last record) or ``"planner_batches"``
+    (mean over those that called the planner); None for a value set directly.
+    """
+    return field_info(label, default=None, metadata={"group": group, "averaged": averaged}, **info)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EpochRecord:
+    """One training-log row: the state of training at one held-out scoring.
+
+    Every field declares its display info (:class:`capo.metrics.FieldInfo`: label, unit,
+    terminal format; :meth:`fields_info`) and its TensorBoard section. A field is None when
+    not recorded: :func:`train` sets every one but the terms the objective does not have
+    (``w_*`` only for weighted objectives, ``control_error`` for the control-error objective,
+    ...); a stored row may lack more. :meth:`as_dict` is the stored JSON form (the store's
+    ``train_logs``), :meth:`from_dict` reads it back.
+    """
+
+    epoch: int = field_info("Epoch", metadata={"group": "progress"}, short="epoch", fmt=">5d",
+                            doc="held-out scoring index, from 1")
+    step: int | None = _field("Step", "progress", fmt="d", doc="optimisation steps so far (applied or skipped)")
+    loss: float | None = _field("Training loss", "train", "steps", short="loss", fmt=">10.4g",
+                                doc="mean training loss over the applied steps since the last record")
+    nll: float | None = _field("Training NLL", "train", "steps", unit="nats", short="nll", fmt=">9.4g",
+                               doc="mean -log q(y | x) per valid agent over those steps")
+    w_mean: float | None = _field("Mean weight", "weights", "steps", short="w_mean", fmt=">8.3g",
+                                  doc="mean raw weight of the valid agents")
+    w_max: float | None = _field("Max weight", "weights", "steps", fmt=">8.3g", doc="largest raw weight of a batch")
+    w_zero_frac: float | None = _field("Zero w. %", "weights", "steps", latex=r"Zero w. \%", short="w_zero",
+                                       unit="%", scale=100.0, digits=1, fmt=">7.2f", doc="share of zero weights")
+    control_error: float | None = _field("Control error", "train", "steps", unit="m/s^2", fmt=">9.4g",
+                                         doc="|pi(y) - pi(yhat)| of the training batches")
+    ego_nll: float | None = _field("Ego NLL", "train", "steps", unit="nats", fmt=">9.4g",
+                                   doc="NLL of the ego's own future (the attention model)")
+    unique_frac: float | None = _field("Unique samples", "weights", "planner_batches", fmt=">7.2f",
+                                       doc="share of distinct counterfactual plans, over the batches that planned")
+    w_ess: float | None = _field("ESS", "weights", "steps", short="w_ess", fmt=">6.2f",
+                                 doc="Kish effective sample size as a fraction of the valid agents")
+    w_all_zero: float | None = _field("All-zero batches", "weights", "steps", fmt=">6.2f",
+                                      doc="share of batches whose weights were all zero")
+    w_event_sum: float | None = _field("Event weight sum", "weights", "steps", fmt=">9.4g",
+                                       doc="weight sum of the agents entering the ego's path, per batch")
+    w_event_n: float | None = _field("Event agents", "weights", "steps", fmt=">7.1f",
+                                     doc="agents entering the ego's path, per batch")
+    w_other_sum: float | None = _field("Other weight sum", "weights", "steps", fmt=">9.4g",
+                                       doc="weight sum of the other valid agents, per batch")
+    w_other_n: float | None = _field("Other agents", "weights", "steps", fmt=">7.1f",
+                                     doc="other valid agents, per batch")
+    weights_reused: float | None = _field("Weights reused", "weights", "steps", fmt=">6.2f",
+                                          doc="share of batches whose weights came from the cache")
+    event_lift: float | None = _field("Event lift", "weights", short="event_lift", fmt=">10.3g",
+                                      doc="pooled mean weight of the agents entering the path over the others'")
+    degenerate: float | None = _field("Degenerate", "weights", short="degen", fmt=">5d",
+                                      doc="1.0 when every batch since the last record had all-zero weights")
+    heldout_loss: float | None = _field("Held-out loss", "heldout", short="heldout", fmt=">9.4g",
+                                        doc="the objective's metric_key on the held-out frames")
+    heldout_nll: float | None = _field("Held-out NLL", "heldout", unit="nats", short="heldout_nll", fmt=">11.4g",
+                                       doc="mean NLL per valid agent on the held-out frames")
+    planner_calls: int | None = _field("Planner calls", "budget", short="planner_calls", fmt=">13d",
+                                       doc="planner calls of the training steps since the last record")
+    heldout_planner_calls: int | None = _field("Held-out planner calls", "budget", fmt=">13d",
+                                               doc="planner calls of this held-out scoring")
+    estimator: str | None = _field("Estimator", "budget", doc="how the loss or its weights were estimated")
+    steps: int | None = _field("Steps", "budget", short="steps", fmt=">6d", doc="applied steps since the last record")
+    skipped_steps: int | None = _field("Skipped steps", "budget", short="skipped", fmt=">7d",
+                                       doc="steps skipped since the last record (non-finite loss or gradient)")
+    wall_time: float | None = _field("Training time", "time", unit="s", short="wall_s", fmt=">7.1f",
+                                     doc="wall time of the training steps since the last record")
+    heldout_time: float | None = _field("Held-out time", "time", unit="s", fmt=">7.1f",
+                                        doc="wall time of this held-out scoring")
+    stats: dict[str, int] | None = _field("Objective counters", "stats",
+                                          doc="the objective's cumulative counters (capo.objectives.base.STAT_KEYS)")
+
+    @classmethod
+    def fields_info(cls) -> tuple[FieldInfo, ...]:
+        """Display info of every field, in order."""
+        return record_fields(cls)
+
+    @classmethod
+    def info(cls, key: str) -> FieldInfo:
+        """Display info of the field ``key``."""
+        known = {f.key: f for f in cls.fields_info()}
+        if key not in known:
+            raise KeyError(f"unknown training-log field {key!r}; known: {', '.join(known)}")
+        return known[key]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The stored JSON form: every field that is not None, in field order."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        if self.stats is not None:
+            out["stats"] = dict(self.stats)
+        return out
+
+    @classmethod
+    def from_dict(cls, row: Mapping[str, Any]) -> EpochRecord:
+        """The record of a stored row (:meth:`as_dict`); a note row, an unknown key or a row without
+        ``epoch`` is a ``ValueError``."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(row) - known)
+        if unknown:
+            raise ValueError(f"training-log row has unknown field {unknown[0]!r} (a note row is not a record); "
+                             f"known fields: {', '.join(sorted(known))}")
+        if "epoch" not in row:
+            raise ValueError(f"training-log row {dict(row)!r} has no 'epoch'")
+        return cls(**row)
+
+    def scalars(self) -> dict[str, float]:
+        """TensorBoard scalars ``{"<section>/<field>": value}``: every numeric field present but the
+        epoch and step (the step is the x axis), and ``stats/<counter>``."""
+        out: dict[str, float] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("epoch", "step", "stats") or isinstance(value, str) or value is None:
+                continue
+            out[f"{f.metadata['group']}/{f.name}"] = float(value)
+        out.update({f"stats/{k}": float(v) for k, v in (self.stats or {}).items()})
+        return out
+
+
+_AVERAGED = tuple(f.name for f in fields(EpochRecord) if f.metadata.get("averaged"))
+_OF_PLANNER_CALLS = tuple(f.name for f in fields(EpochRecord) if f.metadata.get("averaged") == "planner_batches")
+# The columns of `capo train`'s per-epoch lines
+TRAIN_COLUMNS = ("epoch", "loss", "nll", "heldout_loss", "heldout_nll", "w_mean", "w_zero_frac", "w_ess",
+                 "event_lift", "degenerate", "steps", "skipped_steps", "planner_calls", "wall_time")
+
+
+def epoch_records(log: Iterable[Mapping[str, Any]]) -> list[EpochRecord]:
+    """The records of a stored training log (its note rows ``{"note": ...}`` left out)."""
+    return [EpochRecord.from_dict(row) for row in log if "note" not in row]
+
+
+def format_epoch(record: EpochRecord | None) -> str:
+    """One record as the fixed-width columns of :data:`TRAIN_COLUMNS` (blank where the objective has no
+    such term); ``None`` gives the header line."""
+    cells = []
+    for key in TRAIN_COLUMNS:
+        info = EpochRecord.info(key)
+        fmt = info.fmt or ""
+        width = max(len(format(0 if fmt.endswith("d") else 0.0, fmt)), len(info.header))
+        if record is None:
+            cells.append(info.header.rjust(width))
+        else:
+            value = getattr(record, key)
+            cells.append(("" if value is None else info.format(value)).rjust(width))
+    return " ".join(cells)
+
+
+class TensorBoardLog:
+    """Writes each :class:`EpochRecord` as TensorBoard scalars (:meth:`EpochRecord.scalars`) at its step.
+
+    ``log_dir``: the run's directory (TensorBoard shows each directory as a run). Needs the
+    ``tensorboard`` package (``pip install 'capo[tensorboard]'``). Use as a context manager or
+    call :meth:`close`.
+    """
+
+    def __init__(self, log_dir: str | Path) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError as exc:
+            raise ImportError("writing TensorBoard scalars needs the tensorboard package: "
+                              "pip install 'capo[tensorboard]'") from exc
+        self.log_dir = Path(log_dir)
+        self._writer = SummaryWriter(log_dir=str(self.log_dir))
+
+    def __call__(self, record: EpochRecord) -> None:
+        for tag, value in record.scalars().items():
+            self._writer.add_scalar(tag, value, global_step=record.step)
+
+    def close(self) -> None:
+        self._writer.close()
+
+    def __enter__(self) -> TensorBoardLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 @dataclass
 class TrainResult:
-    """The model with its best held-out state loaded, one log row per epoch, the best epoch (>= 1 if trained)."""
+    """The model with its best held-out state loaded, one record per held-out scoring, the best epoch (>= 1 if
+    trained)."""
 
     model: nn.Module
-    log: list[dict[str, Any]] = field(default_factory=list)
+    log: list[EpochRecord] = field(default_factory=list)
     best_epoch: int = 0
 
 
@@ -145,62 +331,18 @@ def trimmed_slots(batch: SceneBatch) -> tuple[SceneBatch, Tensor]:
                    agents_future=None if batch.agents_future is None else batch.agents_future[:, idx]), idx
 
 
-class WeightCache:
-    """Raw planner-derived weights per frame of one dataset and the pass each was computed in.
-
-    The rule of ``TrainConfig.weight_refresh`` (``R`` passes): a frame drawn in pass ``p`` reuses
-    its weights when they were computed in pass ``p - p % R`` or later (``R = 0``: in any pass),
-    else the batch is recomputed. Weights are constants of the weighted NLL, so reusing them
-    changes only which model state they were computed with (at most ``R`` passes old).
-    """
-
-    def __init__(self, frames: int, slots: int, refresh: int) -> None:
-        if refresh < 0:
-            raise ValueError(f"weight_refresh must be >= 0, got {refresh}")
-        self.refresh = refresh
-        self.w = torch.zeros(frames, slots, dtype=torch.float64)  # [frames, N] raw weights (NaN kept)
-        self.nan = torch.zeros(frames, dtype=torch.bool)  # the frame's batch saw non-finite inputs
-        self.computed = torch.full((frames,), -1, dtype=torch.int64)  # pass of the last computation; -1 never
-        self.hits = self.misses = 0
-
-    def _oldest_allowed(self, current_pass: int) -> int:
-        return 0 if self.refresh == 0 else current_pass - current_pass % self.refresh
-
-    def get(self, frames: Tensor, slots: Tensor, current_pass: int) -> RawWeights | None:
-        """Cached weights ``[B, N']`` of ``frames [B]`` at ``slots [N']``, or ``None`` when any is due."""
-        if bool((self.computed[frames] < self._oldest_allowed(current_pass)).any()):
-            self.misses += 1
-            return None
-        self.hits += 1
-        return RawWeights(self.w[frames][:, slots], nan=bool(self.nan[frames].any()))
-
-    def put(self, frames: Tensor, slots: Tensor, raw: RawWeights, current_pass: int) -> None:
-        """Store a batch's computed weights ``raw.w [B, N']`` (masked slots are never read back)."""
-        self.w[frames] = 0.0
-        self.w[frames[:, None], slots[None, :]] = raw.w.detach().to(torch.float64)
-        self.nan[frames] = raw.nan
-        self.computed[frames] = current_pass
-
-
-def _weighted_loss(objective: Objective, model: nn.Module, data: FrameDataset, idx: Tensor,
-                   cache: WeightCache | None, current_pass: int) -> tuple[Tensor, dict[str, float]]:
-    """``objective.loss`` of the frames ``idx`` of ``data``, reusing and filling ``cache`` when given."""
+def _batch_loss(objective: Objective, model: nn.Module, data: FrameDataset, idx: Tensor,
+                cache: WeightCache | None, current_pass: int) -> LossResult:
+    """``objective.loss`` of the frames ``idx`` of ``data``, through ``cache`` (of ``data``) when given."""
     batch, slots = trimmed_slots(data.batch(idx))
     if cache is None:
         return objective.loss(model, batch)
-    cached = cache.get(idx, slots, current_pass)
-    loss, terms = objective.loss(model, batch, weights=cached)
-    if objective.last_weights is not None:
-        cache.put(idx, slots, objective.last_weights, current_pass)
-    terms["weights_reused"] = 0.0 if cached is None else 1.0
-    return loss, terms
+    return cache.loss(objective, model, batch, idx, slots, current_pass)
 
 
 def weight_cache(objective: Objective, data: FrameDataset, refresh: int) -> WeightCache | None:
-    """A cache for ``data`` when ``refresh`` reuses weights and the objective has planner-derived ones."""
-    if refresh == 1 or not objective.caches_weights:
-        return None
-    return WeightCache(len(data), data.mask.shape[1], refresh)
+    """The objective's weight cache for ``data`` under ``weight_refresh = refresh`` (None: nothing to reuse)."""
+    return objective.weight_cache(len(data), data.mask.shape[1], refresh)
 
 
 def _batches(n: int, size: int, generator: torch.Generator | None) -> Iterator[Tensor]:
@@ -221,7 +363,7 @@ def evaluate(objective: Objective, model: nn.Module, data: FrameDataset, batch_s
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for idx in _batches(len(data), batch_size, None):
-            _, terms = _weighted_loss(objective, model, data, idx, cache, current_pass)
+            terms = _batch_loss(objective, model, data, idx, cache, current_pass).terms
             n_valid = float(data.mask[idx].sum())
             metric += terms[objective.metric_key] * len(idx)
             nll += terms["nll"] * n_valid
@@ -233,16 +375,11 @@ def evaluate(objective: Objective, model: nn.Module, data: FrameDataset, batch_s
 
 
 def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: TrainConfig | None = None,
-          on_epoch: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
+          on_epoch: Callable[[EpochRecord], None] | None = None) -> TrainResult:
     """Train ``model`` on ``dataset`` with ``objective`` for the configured budget; returns the selected state.
 
-    One log row per held-out scoring: ``epoch`` (scoring index, from 1), ``step`` (optimisation
-    steps so far), ``loss`` (mean training loss since the last row), ``heldout_loss`` (the
-    objective's metric), ``heldout_nll``, the averaged training terms present (``nll, w_mean,
-    w_max, w_zero_frac, control_error, ...``), ``planner_calls`` (training),
-    ``heldout_planner_calls``, ``estimator``, ``skipped_steps``, ``steps`` (applied since the
-    last row), ``wall_time`` [s] (training), ``heldout_time`` [s], ``stats`` (the objective's
-    cumulative counters).
+    One :class:`EpochRecord` per held-out scoring (its fields say what each value is), passed
+    to ``on_epoch`` as it is made and kept in :attr:`TrainResult.log`.
     """
     cfg = cfg or TrainConfig()
     with _determinism(cfg.deterministic):
@@ -269,7 +406,7 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
         every = (cfg.eval_every or per_pass) if cfg.steps else per_pass
         best = math.inf  # the untrained state is never selected
         best_state, best_epoch, stale = copy.deepcopy(model.state_dict()), 0, 0
-        log: list[dict[str, Any]] = []
+        log: list[EpochRecord] = []
         attempted = 0
         window = _Window(objective)
         batches = _endless_batches(len(train_set), cfg.batch_size, shuffle)
@@ -280,7 +417,8 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
             idx = next(batches)
             attempted += 1
             current_pass = (attempted - 1) // per_pass  # each pass is exactly per_pass batches
-            loss, terms = _weighted_loss(objective, model, train_set, idx, cache, current_pass)
+            result = _batch_loss(objective, model, train_set, idx, cache, current_pass)
+            loss, terms = result.loss, result.terms
             applied = torch.isfinite(loss) and loss.requires_grad
             if applied:
                 optimiser.zero_grad(set_to_none=True)
@@ -298,13 +436,13 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
             held_scores = evaluate(objective, model, held, cfg.batch_size, held_seed, held_cache, current_pass)
             model.train()
             means = window.means()
-            row: dict[str, Any] = {"epoch": len(log) + 1, "step": attempted, **means, **epoch_weight_terms(means),
-                                   "heldout_loss": held_scores["metric"], "heldout_nll": held_scores["nll"],
-                                   "planner_calls": window.planner_calls(),
-                                   "heldout_planner_calls": int(held_scores["planner_calls"]),
-                                   "estimator": objective.estimator, "steps": window.steps,
-                                   "skipped_steps": window.skipped, "wall_time": wall,
-                                   "heldout_time": time.perf_counter() - held_start, "stats": dict(objective.stats)}
+            row = EpochRecord(epoch=len(log) + 1, step=attempted, **means, **epoch_weight_terms(means),
+                              heldout_loss=held_scores["metric"], heldout_nll=held_scores["nll"],
+                              planner_calls=window.planner_calls(),
+                              heldout_planner_calls=int(held_scores["planner_calls"]),
+                              estimator=objective.estimator, steps=window.steps, skipped_steps=window.skipped,
+                              wall_time=wall, heldout_time=time.perf_counter() - held_start,
+                              stats=dict(objective.stats))
             log.append(row)
             window = _Window(objective)
             if on_epoch is not None:
@@ -313,7 +451,7 @@ def train(objective: Objective, model: nn.Module, dataset: FrameDataset, cfg: Tr
                 continue
             select = held_scores["metric"] if rule == "objective" else held_scores["nll"]
             if math.isfinite(select) and select < best:
-                best, best_state, best_epoch, stale = select, copy.deepcopy(model.state_dict()), row["epoch"], 0
+                best, best_state, best_epoch, stale = select, copy.deepcopy(model.state_dict()), row.epoch, 0
             else:
                 stale += 1
                 if stale >= cfg.patience:

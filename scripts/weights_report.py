@@ -57,7 +57,7 @@ def weight_row(objective, model, data, frames: int) -> dict[str, float]:
             batch = trimmed(data.batch(idx))
             if not bool(batch.mask.any()):
                 continue
-            rows.append(objective.loss(model, batch)[1])
+            rows.append(objective.loss(model, batch).terms)
     if not rows:
         return {}
     mean = {k: sum(r[k] for r in rows) / len(rows) for k in rows[0] if k != "event_lift"}

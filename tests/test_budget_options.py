@@ -12,7 +12,7 @@ import torch
 import capo.train as train_module
 from capo.grid.cells import cell_configs
 from capo.grid.config import ConfigError, load_grid_config
-from capo.objectives import build_objective
+from capo.objectives import RawWeights, WeightCache, build_objective
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import make_planner
@@ -149,11 +149,11 @@ def test_model_independent_weights_reused_train_the_same_model_with_fewer_planne
     cached_log, cached = _train_log("grad_true", 0)
     for a, b in zip(exact.state_dict().values(), cached.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
-    assert [r["loss"] for r in exact_log] == pytest.approx([r["loss"] for r in cached_log], rel=1e-12)
-    calls = lambda log: sum(r["planner_calls"] + r["heldout_planner_calls"] for r in log)  # noqa: E731
+    assert [r.loss for r in exact_log] == pytest.approx([r.loss for r in cached_log], rel=1e-12)
+    calls = lambda log: sum(r.planner_calls + r.heldout_planner_calls for r in log)  # noqa: E731
     assert 0 < calls(cached_log) < calls(exact_log) / 2
-    assert "weights_reused" not in exact_log[0] and cached_log[0]["weights_reused"] == 0.0
-    assert [r["weights_reused"] for r in cached_log[1:]] == [1.0, 1.0, 1.0]
+    assert exact_log[0].weights_reused is None and cached_log[0].weights_reused == 0.0
+    assert [r.weights_reused for r in cached_log[1:]] == [1.0, 1.0, 1.0]
 
 
 @pytest.mark.parametrize(("refresh", "computing_passes"), [(0, [0]), (2, [0, 2]), (3, [0, 3])])
@@ -162,37 +162,66 @@ def test_weights_are_computed_only_in_refresh_passes(refresh: int, computing_pas
     assert len(log) == 4
     for p, row in enumerate(log):
         computed = p in computing_passes
-        assert (row["planner_calls"] > 0) == computed, (p, row["planner_calls"])
-        assert (row["heldout_planner_calls"] > 0) == computed, (p, row["heldout_planner_calls"])
-        assert row["weights_reused"] == (0.0 if computed else 1.0)
-        assert ("unique_frac" in row) == computed  # a term of the planner calls only
+        assert (row.planner_calls > 0) == computed, (p, row.planner_calls)
+        assert (row.heldout_planner_calls > 0) == computed, (p, row.heldout_planner_calls)
+        assert row.weights_reused == (0.0 if computed else 1.0)
+        assert (row.unique_frac is not None) == computed  # a term of the planner calls only
 
 
 def test_refresh_one_is_the_exact_path_and_unweighted_objectives_ignore_the_option() -> None:
     exact_log, exact = _train_log("cf_max", 1)
     default_log, default = _train_log("cf_max", 1)
-    assert [r["loss"] for r in exact_log] == [r["loss"] for r in default_log]
+    assert [r.loss for r in exact_log] == [r.loss for r in default_log]
     nll_log, nll = _train_log("nll", 1)
     nll0_log, nll0 = _train_log("nll", 0)
-    assert [r["loss"] for r in nll_log] == [r["loss"] for r in nll0_log] and "weights_reused" not in nll0_log[0]
+    assert [r.loss for r in nll_log] == [r.loss for r in nll0_log] and nll0_log[0].weights_reused is None
     with pytest.raises(ValueError, match="weight_refresh"):
         TrainConfig(weight_refresh=-1)
     with pytest.raises(TypeError, match="no planner-derived weights"):
         build_objective("nll", make_planner("idm")).loss(nll, tiny_dataset().batch(slice(0, 4)),
-                                                         weights=train_module.RawWeights(torch.zeros(4, 3)))
+                                                         weights=RawWeights(torch.zeros(4, 3)))
 
 
 def test_weight_cache_maps_trimmed_slots_back_to_frames() -> None:
-    cache = train_module.WeightCache(frames=5, slots=4, refresh=2)
+    cache = WeightCache(frames=5, slots=4, refresh=2)
     frames, slots = torch.tensor([3, 1]), torch.tensor([0, 2])
     assert cache.get(frames, slots, 0) is None  # never computed
-    cache.put(frames, slots, train_module.RawWeights(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), nan=True), 0)
+    cache.put(frames, slots, RawWeights(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), nan=True), 0)
     got = cache.get(torch.tensor([1, 3]), torch.tensor([2]), 1)  # another batch order and slot set
     assert got is not None and got.nan
     torch.testing.assert_close(got.w, torch.tensor([[float("nan")], [2.0]], dtype=torch.float64), equal_nan=True)
     assert cache.get(frames, slots, 2) is None  # pass 2 starts a refresh: due again
     assert cache.get(torch.tensor([0]), slots, 1) is None  # a frame never computed is always due
     assert (cache.hits, cache.misses) == (1, 3)
+
+
+def test_loss_result_carries_the_weights_and_the_cache_reuses_them() -> None:
+    data = tiny_dataset(frames=8)
+    idx = torch.arange(4)
+    batch = data.batch(idx)
+    model = R2P2Predictor(SCENARIO, seed=0, hidden=8)
+    objective = build_objective("cf_max", make_planner("idm"), k=3)
+    torch.manual_seed(0)
+    first = objective.loss(model, batch)
+    assert first.weights is not None and first.weights.w.shape == batch.mask.shape
+    assert first.terms["planner_calls"] > 0 and first.terms["loss"] == float(first.loss.detach())
+    again = objective.loss(model, batch, weights=first.weights)  # the given weights: no planner call
+    assert again.terms["planner_calls"] == 0 and again.weights is first.weights
+    torch.testing.assert_close(again.loss, first.loss, rtol=0, atol=0)
+    assert build_objective("nll", make_planner("idm")).loss(model, batch).weights is None
+    # the cache belongs to the planner-weighted objectives
+    assert build_objective("nll", make_planner("idm")).weight_cache(8, 3, refresh=0) is None
+    assert objective.weight_cache(8, 3, refresh=1) is None  # every batch recomputed: nothing to keep
+    cache = objective.weight_cache(len(data), data.mask.shape[1], refresh=0)
+    assert isinstance(cache, WeightCache)
+    slots = torch.arange(data.mask.shape[1])
+    torch.manual_seed(0)
+    computed = cache.loss(objective, model, batch, idx, slots, current_pass=0)
+    reused = cache.loss(objective, model, batch, idx, slots, current_pass=1)
+    assert (computed.terms["weights_reused"], reused.terms["weights_reused"]) == (0.0, 1.0)
+    assert computed.terms["planner_calls"] > 0 and reused.terms["planner_calls"] == 0
+    assert (cache.hits, cache.misses) == (1, 1)
+    torch.testing.assert_close(reused.loss, computed.loss, rtol=0, atol=0)
 
 
 # --- eval.control_error_every: the control error on a subsample of steps ---------------------------

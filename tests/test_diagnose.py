@@ -15,6 +15,7 @@ from capo.diagnose import (
     KEYS,
     DiagnoseConfig,
     DiagnosticFrames,
+    DiagnosticMetrics,
     diagnose,
     diagnosis_json,
     diagnostic_frames,
@@ -97,23 +98,23 @@ CROSSING = [True, False, False, True, False]  # 2 of 5 frames: the truth brakes
 def test_true_futures_score_zero_phantom_and_missed_brakes():
     frames = toy_frames(CROSSING, weights=torch.ones(5, 2))
     out = diagnose(BandBrake(), Shifted(), frames)
-    assert set(KEYS) <= set(out)
-    assert out["phantom_brake_rate"] == 0.0 and out["missed_brake_rate"] == 0.0
-    assert out["ade"] == 0.0 and out["fde"] == 0.0 and out["min_ade"] == 0.0 and out["weighted_ade"] == 0.0
-    assert math.isnan(out["nll"]) and math.isnan(out["weighted_nll"])  # no likelihood
-    assert out["frames"] == 5 and out["agents"] == 10
+    assert set(KEYS) <= set(out.as_dict())
+    assert out.phantom_brake_rate == 0.0 and out.missed_brake_rate == 0.0
+    assert out.ade == 0.0 and out.fde == 0.0 and out.min_ade == 0.0 and out.weighted_ade == 0.0
+    assert math.isnan(out.nll) and math.isnan(out.weighted_nll)  # no likelihood
+    assert out.frames == 5 and out.agents == 10
 
 
 def test_phantom_and_missed_brakes_on_a_known_case():
     frames = toy_frames(CROSSING)
     # agent 0 predicted in the lane everywhere: the 3 frames whose truth is clear are phantom brakes
     phantom = diagnose(BandBrake(), Shifted(y0=LANE), frames)
-    assert phantom["phantom_brake_rate"] == pytest.approx(3 / 5) and phantom["missed_brake_rate"] == 0.0
+    assert phantom.phantom_brake_rate == pytest.approx(3 / 5) and phantom.missed_brake_rate == 0.0
     # agent 0 predicted far away everywhere: the 2 crossing frames are missed brakes
     missed = diagnose(BandBrake(), Shifted(y0=20.0), frames)
-    assert missed["missed_brake_rate"] == pytest.approx(2 / 5) and missed["phantom_brake_rate"] == 0.0
+    assert missed.missed_brake_rate == pytest.approx(2 / 5) and missed.phantom_brake_rate == 0.0
     # the brake difference (4 m/s^2) is below a 5 m/s^2 margin: nothing counts
-    assert diagnose(BandBrake(), Shifted(y0=LANE), frames, brake_margin=5.0)["phantom_brake_rate"] == 0.0
+    assert diagnose(BandBrake(), Shifted(y0=LANE), frames, brake_margin=5.0).phantom_brake_rate == 0.0
 
 
 def test_oracle_weights_known_values_and_equal_the_engine():
@@ -139,13 +140,13 @@ def test_weights_belong_to_the_scene_not_the_scored_model():
     before = frames.weights.clone()
     results = [diagnose(BandBrake(), model, frames) for model in (Shifted(), Shifted(dx0=2.0), Shifted(y0=20.0))]
     assert torch.equal(frames.weights, before)  # scoring never touches the weights
-    assert [r["zero_weight_frames"] for r in results] == [0.5] * 3
+    assert [r.zero_weight_frames for r in results] == [0.5] * 3
     # weighted_ade = sum w ade / sum w: only agent 0 of frames 0 and 1 carries weight
-    assert results[0]["weighted_ade"] == 0.0
-    assert results[1]["weighted_ade"] == pytest.approx(2.0)  # agent 0 off by 2 m at every step
-    assert results[1]["ade"] == pytest.approx(2.0 * 4 / 8)  # unweighted: 4 of 8 agents off by 2 m
+    assert results[0].weighted_ade == 0.0
+    assert results[1].weighted_ade == pytest.approx(2.0)  # agent 0 off by 2 m at every step
+    assert results[1].ade == pytest.approx(2.0 * 4 / 8)  # unweighted: 4 of 8 agents off by 2 m
     y_err = (20.0 - 8.0)  # frames 0, 1: agent 0 truly at y = 8, predicted at 20
-    assert results[2]["weighted_ade"] == pytest.approx(y_err)
+    assert results[2].weighted_ade == pytest.approx(y_err)
 
 
 def test_weighted_nll_normalisation_and_all_zero_weights():
@@ -165,19 +166,19 @@ def test_weighted_nll_normalisation_and_all_zero_weights():
     out = diagnose(BandBrake(), cv, DiagnosticFrames(data, oracle, w))
     nll = -cv.log_prob(data.batch(slice(None))).double()
     wv = torch.where(mask, w.double(), 0.0)
-    assert out["weighted_nll"] == pytest.approx(float((wv * nll).sum() / wv.sum()), rel=1e-6)
-    assert out["nll"] == pytest.approx(float(nll[mask].mean()), rel=1e-6)
-    assert out["zero_weight_frames"] == pytest.approx(1 / 4)
+    assert out.weighted_nll == pytest.approx(float((wv * nll).sum() / wv.sum()), rel=1e-6)
+    assert out.nll == pytest.approx(float(nll[mask].mean()), rel=1e-6)
+    assert out.zero_weight_frames == pytest.approx(1 / 4)
     none = diagnose(BandBrake(), cv, DiagnosticFrames(data, oracle, torch.zeros(f, n)))
-    assert math.isnan(none["weighted_nll"]) and math.isnan(none["weighted_ade"]) and math.isfinite(none["nll"])
-    assert none["zero_weight_frames"] == 1.0
+    assert math.isnan(none.weighted_nll) and math.isnan(none.weighted_ade) and math.isfinite(none.nll)
+    assert none.zero_weight_frames == 1.0
 
 
 def test_oracle_is_scored_on_its_stored_samples():
     frames = toy_frames(CROSSING)
     frames.oracle_samples[:, :, 1:, :, 0] += 1.0  # samples 1.. are 1 m off, sample 0 is the truth
     out = diagnose(BandBrake(), OraclePredictor(CFG), frames)
-    assert out["ade"] == 0.0 and out["min_ade"] == 0.0 and math.isnan(out["nll"])
+    assert out.ade == 0.0 and out.min_ade == 0.0 and math.isnan(out.nll)
     with pytest.raises(ValueError, match="oracle samples"):
         diagnose(BandBrake(), OraclePredictor(CFG), frames, k_min_ade=11)
 
@@ -186,6 +187,40 @@ def test_format_diagnosis_names_every_key():
     text = format_diagnosis("band", "shifted", diagnose(BandBrake(), Shifted(), toy_frames(CROSSING)))
     for key in KEYS:
         assert key in text
+
+
+def _nan_as_none(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
+
+
+def test_diagnostic_metrics_declare_their_display_info_and_read_back():
+    metrics = DiagnosticMetrics.metrics()
+    assert tuple(f.key for f in metrics) == KEYS and all(f.higher_is_better is False for f in metrics)
+    info = {f.key: f for f in DiagnosticMetrics.fields_info()}
+    assert tuple(info) == KEYS + COUNT_KEYS and all(f.label for f in info.values())
+    assert info["phantom_brake_rate"].format(0.6) == "60.0%" and info["ade"].format(1.234) == "1.23"
+    assert info["nll"].unit == "nats" and info["ade"].unit == "m" and info["frames"].higher_is_better is None
+    out = diagnose(BandBrake(), Shifted(y0=LANE), toy_frames(CROSSING))
+    stored = json.loads(diagnosis_json(out))  # NaN -> null, as the store keeps it
+    back = DiagnosticMetrics.from_dict(stored)
+    assert math.isnan(back.nll) and back.phantom_brake_rate == out.phantom_brake_rate == pytest.approx(3 / 5)
+    assert _nan_as_none(back.as_dict()) == _nan_as_none(out.as_dict()) == stored
+    with pytest.raises(ValueError, match="unknown diagnostic field 'nope'.*known: nll"):
+        DiagnosticMetrics.from_dict({"nope": 1.0})
+
+
+def test_committed_store_diagnoses_read_as_records():
+    import sqlite3
+    from pathlib import Path
+
+    store = Path(__file__).parent.parent / "results" / "paper" / "results.sqlite"
+    conn = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
+    rows = [json.loads(r[0]) for r in conn.execute("SELECT metrics_json FROM diagnostics WHERE status = 'done'")]
+    conn.close()
+    assert rows
+    for row in rows:
+        record = DiagnosticMetrics.from_dict(row)
+        assert _nan_as_none(record.as_dict()) == row
 
 
 # --- recording on the simulator (tiny) -----------------------------------------------------------
@@ -216,9 +251,9 @@ def test_recorded_frames_from_the_test_configuration(tmp_path):
     assert torch.equal(again.oracle_samples, frames.oracle_samples) and torch.equal(again.weights, frames.weights)
     assert torch.equal(again.data.agents_future, frames.data.agents_future)
     truth = diagnose(planner, Shifted(), again)
-    assert truth["phantom_brake_rate"] == 0.0 and truth["missed_brake_rate"] == 0.0 and truth["ade"] == 0.0
+    assert truth.phantom_brake_rate == 0.0 and truth.missed_brake_rate == 0.0 and truth.ade == 0.0
     cv = diagnose(planner, ConstantVelocityPredictor(SIM_CFG), again)
-    assert cv["ade"] > 0 and cv["min_ade"] == pytest.approx(cv["ade"])  # unfitted CV: deterministic
+    assert cv.ade > 0 and cv.min_ade == pytest.approx(cv.ade)  # unfitted CV: deterministic
     with pytest.raises(ValueError, match="weights of planner"):
         diagnose(IDMPlanner(time_headway=2.0), Shifted(), again)  # another planner's weights
 
@@ -270,6 +305,6 @@ def test_a_likelihood_model_gets_an_nll():
     out = diagnose(BandBrake(), model, frames)
     with torch.no_grad():
         nll = -model.log_prob(frames.data.batch(slice(None))).double()
-    assert out["nll"] == pytest.approx(float(nll.mean()), rel=1e-5)
-    assert out["weighted_nll"] == pytest.approx(out["nll"], rel=1e-5)  # uniform weights
-    assert math.isfinite(out["min_ade"]) and math.isfinite(out["ade"])
+    assert out.nll == pytest.approx(float(nll.mean()), rel=1e-5)
+    assert out.weighted_nll == pytest.approx(out.nll, rel=1e-5)  # uniform weights
+    assert math.isfinite(out.min_ade) and math.isfinite(out.ade)

@@ -15,7 +15,7 @@ from torch import nn
 
 from capo.batch import SceneBatch
 from capo.data import FrameDataset
-from capo.objectives import build_objective
+from capo.objectives import PlannerWeightedObjective, build_objective
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import OBJECTIVES, UnknownNameError, make_planner
@@ -100,8 +100,10 @@ def test_contract(name: str, planner_name: str) -> None:
     objective = quiet_objective(name, planner)
     model = tiny_model(objective.predictor)
     batch = make_batch(b=4, n=3, t=T, p=P)
-    loss, terms = objective.loss(model, batch)
+    result = objective.loss(model, batch)
+    loss, terms = result.loss, result.terms
     assert loss.dim() == 0 and torch.isfinite(loss)
+    assert (result.weights is not None) == isinstance(objective, PlannerWeightedObjective)
     assert {"loss", "nll", "planner_calls"} <= set(terms) and all(isinstance(v, float) for v in terms.values())
     assert all(math.isfinite(v) for k, v in terms.items() if k not in MAY_BE_NAN)
     if name in WEIGHTED:
@@ -182,8 +184,8 @@ def test_sensitivity_path_is_used_and_matches_autograd() -> None:
     adjoint = build_objective("grad_true", _SensitivityIDM())
     assert adjoint.estimator == "sensitivity" and "sensitivity" in adjoint.notes[0]
     model = tiny_model("r2p2")
-    _, a = adjoint.loss(model, batch)
-    _, b = build_objective("grad_true", make_planner("idm")).loss(model, batch)
+    a = adjoint.loss(model, batch).terms
+    b = build_objective("grad_true", make_planner("idm")).loss(model, batch).terms
     assert a["w_mean"] == pytest.approx(b["w_mean"]) and a["loss"] == pytest.approx(b["loss"])
 
 
@@ -219,8 +221,8 @@ def test_finite_differences_match_exact_gradients(planner_name: str, method: str
     assert rows <= 3 + 4 * T * int(batch.mask.sum()) and calls >= 1
     # the objective's default step (5 cm) agrees too
     model = tiny_model("r2p2")
-    w_exact = quiet_objective("grad_true", planner).loss(model, batch)[1]["w_mean"]
-    w_fd = quiet_objective("grad_true", planner, method="finite_difference").loss(model, batch)[1]["w_mean"]
+    w_exact = quiet_objective("grad_true", planner).loss(model, batch).terms["w_mean"]
+    w_fd = quiet_objective("grad_true", planner, method="finite_difference").loss(model, batch).terms["w_mean"]
     assert w_exact > 0 and w_fd == pytest.approx(w_exact, rel=1e-3)
 
 
@@ -247,7 +249,8 @@ def test_smoothed_estimator_approaches_exact_gradients(planner_name: str, method
 def test_all_zero_weights(name: str) -> None:
     objective = quiet_objective(name, make_planner("idm"))
     model = tiny_model("r2p2")
-    loss, terms = objective.loss(model, far_batch())
+    result = objective.loss(model, far_batch())
+    loss, terms = result.loss, result.terms
     assert float(loss.detach()) == 0.0 and terms["w_max"] == 0.0 and terms["w_zero_frac"] == 1.0
     assert objective.stats["zero_weight_batches"] == 1 and objective.stats["nan_batches"] == 0
     loss.backward()
@@ -266,7 +269,7 @@ class _NaNAgent(GaussianPredictor):
 @pytest.mark.parametrize("name", ["cf_max", "grad_pred", "control_error"])
 def test_nan_samples_are_zero_weight_and_counted(name: str) -> None:
     objective = quiet_objective(name, make_planner("idm"))
-    loss, terms = objective.loss(_NaNAgent(T), make_batch(b=4, n=3, t=T, p=P))
+    loss = objective.loss(_NaNAgent(T), make_batch(b=4, n=3, t=T, p=P)).loss
     assert torch.isfinite(loss) and objective.stats["nan_batches"] == 1
     loss.backward()
 
@@ -276,7 +279,8 @@ def test_empty_batch(name: str) -> None:
     objective = quiet_objective(name, make_planner("idm"))
     model = tiny_model(objective.predictor)
     batch = make_batch(b=2, n=3, t=T, p=P)
-    loss, terms = objective.loss(model, replace(batch, mask=torch.zeros_like(batch.mask)))
+    result = objective.loss(model, replace(batch, mask=torch.zeros_like(batch.mask)))
+    loss, terms = result.loss, result.terms
     assert torch.isfinite(loss) and objective.stats["empty_batches"] == 1 and terms["planner_calls"] == 0
     loss.backward()
 
@@ -318,7 +322,8 @@ def test_weight_normalisation(normalize: str) -> None:
     batch = make_batch(b=4, n=3, t=T, p=P)
     model = tiny_model("r2p2")
     torch.manual_seed(0)
-    loss, terms = quiet_objective("cf_max", make_planner("idm"), normalize=normalize, floor=0.01).loss(model, batch)
+    result = quiet_objective("cf_max", make_planner("idm"), normalize=normalize, floor=0.01).loss(model, batch)
+    loss, terms = result.loss, result.terms
     assert torch.isfinite(loss) and float(loss.detach()) != 0.0
     if normalize == "batch_mean":  # the mean weight is 1: with equal NLLs it would be the NLL
         assert 0.0 < abs(float(loss.detach())) < 50 * abs(terms["nll"])
@@ -346,7 +351,8 @@ def test_control_error_gradient_is_unbiased(differentiable: bool) -> None:
     batch = replace(batch, agents_future=(model.mean(batch) - model.offset).detach())  # truth = CV extrapolation
     torch.manual_seed(0)
     objective = quiet_objective("control_error", _FinalX(differentiable), k=20000)
-    loss, terms = objective.loss(model, batch)
+    result = objective.loss(model, batch)
+    loss, terms = result.loss, result.terms
     loss.backward()
     normal = torch.distributions.Normal(0.0, 1.0)
     d_m = 2 * float(normal.cdf(torch.tensor(m / s))) - 1
@@ -378,11 +384,12 @@ def test_train_runs_logs_and_is_deterministic() -> None:
     log = runs[0].log
     assert len(log) == 2 and 0 <= runs[0].best_epoch <= 2
     row = log[0]
-    assert {"loss", "heldout_loss", "heldout_nll", "w_mean", "planner_calls", "estimator", "wall_time"} <= set(row)
-    assert row["estimator"] == "counterfactual" and row["planner_calls"] > 0 and row["steps"] == 3
+    assert {"loss", "heldout_loss", "heldout_nll", "w_mean", "planner_calls", "estimator", "wall_time"} <= set(
+        row.as_dict())
+    assert row.estimator == "counterfactual" and row.planner_calls > 0 and row.steps == 3
     for a, b in zip(runs[0].model.state_dict().values(), runs[1].model.state_dict().values()):
         assert torch.equal(a, b)
-    assert [r["loss"] for r in runs[0].log] == [r["loss"] for r in runs[1].log]
+    assert [r.loss for r in runs[0].log] == [r.loss for r in runs[1].log]
 
 
 def test_train_selects_control_error_and_skips_nonfinite_steps() -> None:
@@ -393,8 +400,8 @@ def test_train_selects_control_error_and_skips_nonfinite_steps() -> None:
     data = tiny_dataset(8)
     result = train(build_objective("nll", make_planner("idm")), _Exploding(T), data,
                    TrainConfig(epochs=1, batch_size=4, holdout=0.25))
-    assert result.log[0]["skipped_steps"] > 0 and result.log[0]["steps"] == 0
+    assert result.log[0].skipped_steps > 0 and result.log[0].steps == 0
     objective = build_objective("control_error", make_planner("idm"), k=2)
     result = train(objective, R2P2Predictor(SCENARIO, seed=0, hidden=8), data,
                    TrainConfig(epochs=1, batch_size=4, holdout=0.25))
-    assert math.isfinite(result.log[0]["heldout_loss"]) and "control_error" in result.log[0]
+    assert math.isfinite(result.log[0].heldout_loss) and result.log[0].control_error is not None

@@ -39,7 +39,7 @@ def test_train_then_closed_loop(objective_name, planner_name, datasets, tmp_path
     model = PREDICTORS.create(objective.predictor, scenario=TRAIN_CFG, seed=0, hidden=8)
     result = train(objective, model, datasets(planner_name),
                    TrainConfig(epochs=1, batch_size=16, k=2, max_frames=36, patience=1, seed=0))
-    assert result.log and all(math.isfinite(v) for v in (result.log[-1]["loss"],))
+    assert result.log and math.isfinite(result.log[-1].loss)
     path = tmp_path / "model.safetensors"
     save_predictor(result.model, path)
     rows = run_episodes(TEST_CFG, planner, load_predictor(path), episode_seeds(0, 1), k=1)

@@ -98,7 +98,8 @@ def test_stopper_weights_at_the_band_edge_are_not_zero(name: str) -> None:
     objective = build_objective(name, stopper, **({"k": 2} if name == "grad_pred" else {}))
     assert objective.estimator == "smoothed"
     torch.manual_seed(0)
-    loss, terms = objective.loss(R2P2Predictor(SCENARIO, seed=0, hidden=8), batch)
+    result = objective.loss(R2P2Predictor(SCENARIO, seed=0, hidden=8), batch)
+    loss, terms = result.loss, result.terms
     assert terms["w_all_zero"] == 0.0 and terms["w_max"] > 0.0
     assert torch.isfinite(loss) and loss.requires_grad
     if name == "grad_true":  # the edge agent carries the weight, the far one none
@@ -130,7 +131,7 @@ def test_training_log_carries_the_weight_statistics_and_the_degenerate_flag() ->
     rows = {}
     for method in ("finite_difference", "auto"):
         objective = build_objective("grad_true", make_planner("stopper"), method=method)
-        row = train(objective, R2P2Predictor(SCENARIO, seed=0, hidden=8), data, cfg).log[-1]
+        row = train(objective, R2P2Predictor(SCENARIO, seed=0, hidden=8), data, cfg).log[-1].as_dict()
         logged = {"w_ess", "w_all_zero", "w_zero_frac", "w_event_sum", "w_event_n", "w_other_sum", "w_other_n"}
         assert logged <= set(row)
         rows[method] = {**row, **epoch_weight_terms(row)}

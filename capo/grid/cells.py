@@ -7,6 +7,7 @@ collect / train / eval configs; it is a frozen dataclass hashed from its canonic
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -18,7 +19,7 @@ from typing import Any, Callable, Literal
 
 from capo.data import CollectConfig
 from capo.grid.config import EvalConfig, GridConfig
-from capo.train import TrainConfig
+from capo.train import EpochRecord, TensorBoardLog, TrainConfig
 from planners.base import Planner
 
 # Every cell and collection runs single-threaded: torch's reductions depend on the thread
@@ -51,6 +52,9 @@ class Cell:
     collect: CollectConfig | None = None
     train: TrainConfig | None = None
     objective_options_json: str = "{}"  # the objective's options as canonical JSON ({} = its defaults)
+    # Write the training records as TensorBoard scalars under <root>/tensorboard (GridConfig.tensorboard);
+    # how a cell is watched, not what it computes: not in to_dict, so not in the hash
+    tensorboard: bool = False
 
     @property
     def objective_options(self) -> dict[str, Any]:
@@ -95,7 +99,8 @@ def make_cell(cfg: GridConfig, planner: str, objective: str, seed: int, spec_jso
     return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json or planner_spec_json(planner),
                 objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=replace(cfg.collect, seed=seed),
                 train=replace(cfg.train, seed=seed),
-                objective_options_json=json.dumps(cfg.objective_options.get(objective, {}), sort_keys=True))
+                objective_options_json=json.dumps(cfg.objective_options.get(objective, {}), sort_keys=True),
+                tensorboard=cfg.tensorboard)
 
 
 def cell_configs(cfg: GridConfig) -> list[Cell]:
@@ -209,16 +214,38 @@ class CellResult:
 
 @dataclass
 class Trained:
-    """A trained cell's model, its log (notes first, then one row per epoch) and artifact paths."""
+    """A trained cell's model, its log as stored (notes ``{"note": ...}`` first, then each
+    :meth:`capo.train.EpochRecord.as_dict`) and artifact paths."""
 
     model: Any
     log: list[dict[str, Any]]
     artifacts: dict[str, str]
 
 
+def _each(listeners: list[Callable[[EpochRecord], None]]) -> Callable[[EpochRecord], None] | None:
+    """One callback calling every listener in turn (None for none)."""
+    if not listeners:
+        return None
+
+    def call(record: EpochRecord) -> None:
+        for listener in listeners:
+            listener(record)
+    return call
+
+
+def tensorboard_run(cell: Cell, log_dir: Path) -> Path:
+    """The TensorBoard run directory of ``cell`` under ``log_dir``: ``<planner>/<objective>/s<seed>``."""
+    return Path(log_dir) / cell.planner / cell.objective / f"s{cell.seed}"
+
+
 def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
-               on_epoch: Callable[[dict[str, Any]], None] | None = None) -> Trained:
-    """Train the cell's predictor on its planner's dataset and save the checkpoint."""
+               on_epoch: Callable[[EpochRecord], None] | None = None, tensorboard: Path | None = None) -> Trained:
+    """Train the cell's predictor on its planner's dataset and save the checkpoint.
+
+    ``tensorboard``: a directory to write each epoch record to as TensorBoard scalars, in the
+    cell's run :func:`tensorboard_run` (default: ``root/tensorboard`` when ``cell.tensorboard``,
+    else none).
+    """
     from capo.data import FrameDataset
     from capo.objectives import build_objective
     from capo.predictors.checkpoint import save_predictor
@@ -227,6 +254,8 @@ def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
     from capo.train import train
 
     root = Path(root)
+    if tensorboard is None and cell.tensorboard:
+        tensorboard = root / "tensorboard"
     planner = planner if planner is not None else planner_from_spec(cell.planner_spec)
     data_path = dataset_path(cell, root)
     if not data_path.exists():
@@ -242,11 +271,16 @@ def train_cell(cell: Cell, root: Path, planner: Planner | None = None,
     else:
         model = PREDICTORS.create(objective.predictor, scenario=scenario_config(cell.scenario, "train"),
                                   seed=cell.seed, hidden=cell.train.hidden)
-    result = train(objective, model, data, cell.train, on_epoch=on_epoch)
+    with contextlib.ExitStack() as stack:
+        listeners = [] if on_epoch is None else [on_epoch]
+        if tensorboard is not None:
+            listeners.append(stack.enter_context(TensorBoardLog(tensorboard_run(cell, tensorboard))))
+        result = train(objective, model, data, cell.train, on_epoch=_each(listeners))
     ckpt = root / "checkpoints" / f"{cell.planner}-{cell.objective}-s{cell.seed}-{cell.hash}.safetensors"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     save_predictor(result.model, ckpt)
-    return Trained(result.model, notes + list(result.log), {"checkpoint": str(ckpt), "dataset": str(data_path)})
+    return Trained(result.model, notes + [r.as_dict() for r in result.log],
+                   {"checkpoint": str(ckpt), "dataset": str(data_path)})
 
 
 def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
@@ -290,4 +324,5 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
 
 
 __all__ = ["CELL_THREADS", "Cell", "CellResult", "Trained", "make_cell", "cell_configs", "dataset_path",
-           "collect_task", "pretrain_path", "pretrain_task", "timed", "train_cell", "run_cell", "planner_spec_json"]
+           "collect_task", "pretrain_path", "pretrain_task", "timed", "tensorboard_run",
+           "train_cell", "run_cell", "planner_spec_json"]

@@ -100,6 +100,10 @@ class GridConfig:
     objective_options: dict[str, dict[str, Any]] = field(default_factory=dict)
     # The diagnose stage after the cells (``[diagnose]``); not in any cell's hash.
     diagnose: DiagnoseGridConfig = field(default_factory=DiagnoseGridConfig)
+    # Write every trained cell's epoch records (capo.train.EpochRecord) as TensorBoard scalars
+    # under <out>/tensorboard/<planner>/<objective>/s<seed> (needs the tensorboard extra); not in any
+    # cell's hash (a finished cell is not rerun to write them)
+    tensorboard: bool = False
     # [s] wall-time limit of each task of a cell (its data collection, pretraining, training + test
     # episodes, diagnosis), past which the task's worker is killed and the cell fails; 0 = none.
     # Not in any cell's hash. The slowest cell measured (results/sweep) took under 2 h.

@@ -11,7 +11,15 @@ from __future__ import annotations
 from typing import Any
 
 from capo.objectives.attention import AttentionObjective, AttentionWeightObjective
-from capo.objectives.base import STAT_KEYS, Objective, PlannerWeightedObjective, RawWeights, WeightOptions
+from capo.objectives.base import (
+    STAT_KEYS,
+    LossResult,
+    Objective,
+    PlannerWeightedObjective,
+    RawWeights,
+    WeightCache,
+    WeightOptions,
+)
 from capo.objectives.control import ControlErrorObjective
 from capo.objectives.counterfactual import CFMaxObjective, CFMeanObjective, CounterfactualObjective
 from capo.objectives.estimators import ESTIMATORS, choose_estimator
@@ -21,7 +29,7 @@ from capo.registry import OBJECTIVES
 from planners.base import Planner
 
 __all__ = ["ESTIMATORS", "STAT_KEYS", "AttentionObjective", "AttentionWeightObjective", "CFMaxObjective",
-           "PlannerWeightedObjective", "RawWeights",
+           "LossResult", "PlannerWeightedObjective", "RawWeights", "WeightCache",
            "CFMeanObjective", "ControlErrorObjective", "CounterfactualObjective", "GradPredObjective",
            "GradTrueObjective", "GradientObjective", "NLLObjective", "Objective", "WeightOptions", "build_objective",
            "choose_estimator"]

@@ -45,7 +45,7 @@ class AttentionObjective(Objective):
     """Mean agent NLL + mean ego NLL of an attention predictor (the unweighted baseline).
 
     Example:
-        >>> loss, terms = AttentionObjective(planner).loss(AttentionPredictor(cfg), batch)
+        >>> result = AttentionObjective(planner).loss(AttentionPredictor(cfg), batch)  # a LossResult
     """
 
     predictor = "attention"

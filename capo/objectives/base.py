@@ -4,7 +4,9 @@ An objective holds its planner (as decision-focused-learning losses hold their s
 and maps ``(model, batch)`` to a scalar loss plus named float terms to log::
 
     objective = build_objective("cf_max", planner, k=10)
-    loss, terms = objective.loss(model, batch)   # terms["loss"], terms["nll"], ...
+    result = objective.loss(model, batch)        # a LossResult
+    result.loss, result.terms                    # scalar tensor; terms["loss"], terms["nll"], ...
+    result.weights                               # the raw planner-derived weights it used (or None)
     objective.name                               # the registry name it was built under
     objective.estimator                          # how the loss/weights were estimated
     objective.notes                              # user-facing notes (estimator choice), each once
@@ -264,6 +266,21 @@ class RawWeights:
     terms: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class LossResult:
+    """What :meth:`Objective.loss` gives for one batch.
+
+    ``loss``: the scalar loss (with its graph); ``terms``: named floats to log, always with
+    ``loss``, ``nll`` and ``planner_calls``; ``weights``: the raw planner-derived weights the
+    loss used (computed for this batch or passed in), None for an objective without them or
+    a batch without a valid agent.
+    """
+
+    loss: Tensor
+    terms: dict[str, float]
+    weights: RawWeights | None = None
+
+
 # --- the base class ---------------------------------------------------------------------------
 
 
@@ -293,7 +310,6 @@ class Objective(abc.ABC):
     Options: ClassVar[type] = NoOptions
     metric_key: ClassVar[str] = "loss"
     samples_option: ClassVar[str | None] = None
-    caches_weights: ClassVar[bool] = False  # its loss is a weighted NLL whose weights may be reused
 
     def __init__(self, planner: Planner, *, name: str | None = None, **options: Any) -> None:
         self.name = name or type(self).__name__
@@ -302,7 +318,6 @@ class Objective(abc.ABC):
         self.estimator = "likelihood"
         self.notes: list[str] = []
         self.stats: dict[str, int] = {k: 0 for k in STAT_KEYS}
-        self.last_weights: RawWeights | None = None  # the raw weights the last loss() computed, if any
 
     def set_options(self, **options: Any) -> None:
         """Replace some options (e.g. the sample count from a training config)."""
@@ -313,31 +328,39 @@ class Objective(abc.ABC):
         """Raise ``TypeError`` when ``model`` is not a predictor this objective can train."""
         require_likelihood(self.name, model)
 
-    def loss(self, model: nn.Module, batch: SceneBatch,
-             weights: RawWeights | None = None) -> tuple[Tensor, dict[str, float]]:
-        """-> (scalar loss, terms). Terms always hold ``loss``, ``nll`` and ``planner_calls``.
+    def loss(self, model: nn.Module, batch: SceneBatch, weights: RawWeights | None = None) -> LossResult:
+        """The :class:`LossResult` of a training batch (``batch.agents_future`` set).
 
         ``weights``: raw weights computed earlier for this batch (a :class:`PlannerWeightedObjective`
-        only; :class:`capo.train.WeightCache`); the planner is then not called.
+        only, from its :class:`WeightCache`); the planner is then not called.
         """
         self.check_model(model)
         if batch.agents_future is None:
             raise ValueError(f"objective {self.name!r} needs a training batch (agents_future)")
-        if weights is not None and not self.caches_weights:
+        if weights is not None and not isinstance(self, PlannerWeightedObjective):
             raise TypeError(f"objective {self.name!r} has no planner-derived weights to reuse")
         self.stats["batches"] += 1
-        self.last_weights = None
         calls = self.stats["planner_calls"]
         if not bool(batch.mask.any()):
             self.stats["empty_batches"] += 1
             loss, terms = self.empty_loss(model, batch)
-        elif weights is not None:
-            loss, terms = self.loss_with_weights(model, batch, weights)
+            used = None
         else:
-            loss, terms = self.compute_loss(model, batch)
+            loss, terms, used = self._valid_batch_loss(model, batch, weights)
         terms["loss"] = float(loss.detach())
         terms["planner_calls"] = float(self.stats["planner_calls"] - calls)
-        return loss, terms
+        return LossResult(loss, terms, used)
+
+    def _valid_batch_loss(self, model: nn.Module, batch: SceneBatch,
+                          weights: RawWeights | None) -> tuple[Tensor, dict[str, float], RawWeights | None]:
+        """(loss, terms, raw weights used) of a batch with at least one valid agent."""
+        loss, terms = self.compute_loss(model, batch)
+        return loss, terms, None
+
+    def weight_cache(self, frames: int, slots: int, refresh: int) -> WeightCache | None:
+        """A cache of this objective's raw weights for a data set of ``frames`` frames and ``slots`` agent
+        slots under ``TrainConfig.weight_refresh = refresh``; None when there is nothing to reuse."""
+        return None
 
     @abc.abstractmethod
     def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
@@ -346,11 +369,6 @@ class Objective(abc.ABC):
     def empty_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         """Loss of a batch without a valid agent: zero, with zero gradients."""
         return zero_loss(model), {"nll": 0.0}
-
-    def loss_with_weights(self, model: nn.Module, batch: SceneBatch,
-                          weights: RawWeights) -> tuple[Tensor, dict[str, float]]:
-        """The loss with raw weights computed earlier (objectives with ``caches_weights`` only)."""
-        raise TypeError(f"objective {self.name!r} has no planner-derived weights to reuse")
 
     # --- for subclasses -------------------------------------------------------------------------
 
@@ -406,25 +424,80 @@ class PlannerWeightedObjective(Objective):
     """A weighted NLL whose raw weights come from the planner (``grad_*``, ``cf_*``): ``raw_weights``.
 
     The weights are constants of the loss, so a trainer may compute them for a frame once and
-    reuse them for a while (``TrainConfig.weight_refresh``, :class:`capo.train.WeightCache`):
-    ``loss(model, batch, weights=...)`` then skips the planner. ``last_weights`` holds what the
-    last ``loss`` computed (``None`` when it reused weights or the batch had no valid agent).
+    reuse them for a while (``TrainConfig.weight_refresh``): :meth:`weight_cache` gives the
+    cache, :meth:`WeightCache.loss` answers from it or computes and keeps what
+    ``loss(model, batch)`` used (``LossResult.weights``); ``loss(model, batch, weights=...)``
+    skips the planner.
     """
-
-    caches_weights = True
 
     @abc.abstractmethod
     def raw_weights(self, model: nn.Module, batch: SceneBatch) -> RawWeights:
         """Raw weights of a batch with at least one valid agent (calls the planner)."""
 
     def compute_loss(self, model: nn.Module, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
-        raw = self.raw_weights(model, batch)
-        self.last_weights = raw
-        return self.loss_with_weights(model, batch, raw)
+        return self.loss_with_weights(model, batch, self.raw_weights(model, batch))
+
+    def _valid_batch_loss(self, model: nn.Module, batch: SceneBatch,
+                          weights: RawWeights | None) -> tuple[Tensor, dict[str, float], RawWeights | None]:
+        weights = weights if weights is not None else self.raw_weights(model, batch)
+        loss, terms = self.loss_with_weights(model, batch, weights)
+        return loss, terms, weights
 
     def loss_with_weights(self, model: nn.Module, batch: SceneBatch,
                           weights: RawWeights) -> tuple[Tensor, dict[str, float]]:
+        """The weighted NLL of a batch with raw weights ``weights.w [B, N]`` given."""
         loss, terms = self.weighted_nll(model.log_prob(batch), weights.w, batch.mask, self.options,
                                         nan=weights.nan, event=self.path_events(batch))
         terms.update(weights.terms)
         return loss, terms
+
+    def weight_cache(self, frames: int, slots: int, refresh: int) -> WeightCache | None:
+        return None if refresh == 1 else WeightCache(frames, slots, refresh)
+
+
+class WeightCache:
+    """Raw planner-derived weights per frame of one data set and the pass each was computed in.
+
+    The rule of ``TrainConfig.weight_refresh`` (``R`` passes): a frame drawn in pass ``p`` reuses
+    its weights when they were computed in pass ``p - p % R`` or later (``R = 0``: in any pass),
+    else the batch is recomputed. Weights are constants of the weighted NLL, so reusing them
+    changes only which model state they were computed with (at most ``R`` passes old).
+    """
+
+    def __init__(self, frames: int, slots: int, refresh: int) -> None:
+        if refresh < 0:
+            raise ValueError(f"weight_refresh must be >= 0, got {refresh}")
+        self.refresh = refresh
+        self.w = torch.zeros(frames, slots, dtype=torch.float64)  # [frames, N] raw weights (NaN kept)
+        self.nan = torch.zeros(frames, dtype=torch.bool)  # the frame's batch saw non-finite inputs
+        self.computed = torch.full((frames,), -1, dtype=torch.int64)  # pass of the last computation; -1 never
+        self.hits = self.misses = 0
+
+    def _oldest_allowed(self, current_pass: int) -> int:
+        return 0 if self.refresh == 0 else current_pass - current_pass % self.refresh
+
+    def get(self, frames: Tensor, slots: Tensor, current_pass: int) -> RawWeights | None:
+        """Cached weights ``[B, N']`` of ``frames [B]`` at ``slots [N']``, or ``None`` when any is due."""
+        if bool((self.computed[frames] < self._oldest_allowed(current_pass)).any()):
+            self.misses += 1
+            return None
+        self.hits += 1
+        return RawWeights(self.w[frames][:, slots], nan=bool(self.nan[frames].any()))
+
+    def put(self, frames: Tensor, slots: Tensor, raw: RawWeights, current_pass: int) -> None:
+        """Store a batch's computed weights ``raw.w [B, N']`` (masked slots are never read back)."""
+        self.w[frames] = 0.0
+        self.w[frames[:, None], slots[None, :]] = raw.w.detach().to(torch.float64)
+        self.nan[frames] = raw.nan
+        self.computed[frames] = current_pass
+
+    def loss(self, objective: PlannerWeightedObjective, model: nn.Module, batch: SceneBatch, frames: Tensor,
+             slots: Tensor, current_pass: int) -> LossResult:
+        """``objective.loss`` of ``batch`` (the frames ``frames [B]`` of the cached data set, its agent
+        slots ``slots [N']``), reusing the cached weights when allowed, else computing and keeping them.
+        Adds the term ``weights_reused`` (1.0 or 0.0)."""
+        cached = self.get(frames, slots, current_pass)
+        result = objective.loss(model, batch, weights=cached)
+        if cached is None and result.weights is not None:
+            self.put(frames, slots, result.weights, current_pass)
+        return replace(result, terms={**result.terms, "weights_reused": 0.0 if cached is None else 1.0})

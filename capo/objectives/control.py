@@ -70,7 +70,7 @@ class ControlErrorObjective(Objective):
 
     Example:
         >>> obj = ControlErrorObjective(IDMPlanner(), k=4)
-        >>> loss, terms = obj.loss(model, batch)  # terms["control_error"] in m/s^2
+        >>> obj.loss(model, batch).terms["control_error"]  # m/s^2
     """
 
     label = "R2P2 Gain_pi1"

@@ -66,7 +66,7 @@ class CFMaxObjective(CounterfactualObjective):
 
     Example:
         >>> obj = build_objective("cf_max", MPCPlanner(), k=10)
-        >>> loss, terms = obj.loss(model, batch)  # terms: w_mean, w_max, unique_frac, ...
+        >>> result = obj.loss(model, batch)  # result.terms: w_mean, w_max, unique_frac, ...
     """
 
     label = "R2P2 Weight_pik"

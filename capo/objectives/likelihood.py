@@ -18,7 +18,7 @@ class NLLObjective(Objective):
     Every agent counts alike (Table II, Gain_y); the planner is not used.
 
     Example:
-        >>> loss, terms = NLLObjective(planner).loss(model, batch)
+        >>> result = NLLObjective(planner).loss(model, batch)  # result.loss, result.terms
     """
 
     label = "R2P2 Gain_y"
