@@ -8,7 +8,8 @@ drop stale rows in theirs, so a process killed at any moment leaves each cell ei
 complete or empty.
 
 Only the driver process writes (workers return rows to it); any number of readers
-(reports, notebooks) may open the file at the same time thanks to WAL.
+(reports, notebooks) may open the file at the same time thanks to WAL, read-only
+(``ResultStore(path, read_only=True)``) so that reading leaves the file as it was.
 
 Schema (version :data:`SCHEMA_VERSION`)::
 
@@ -206,11 +207,24 @@ class ResultStore:
     """SQLite store of grid results; see the module docstring for the schema and invariant.
 
     Only one process (the grid driver) may write; readers may run concurrently.
+    ``read_only=True`` opens an existing store without changing it (reports, studies): writes raise.
     Usable as a context manager, which closes the connection on exit.
     """
 
-    def __init__(self, path: str | os.PathLike[str] = DEFAULT_PATH) -> None:
+    def __init__(self, path: str | os.PathLike[str] = DEFAULT_PATH, read_only: bool = False) -> None:
         self.path = Path(path)
+        self.read_only = read_only
+        self._columns: tuple[tuple[str, type], ...] = ()
+        if read_only:
+            # A reader changes nothing in the file, not even its journal mode (a committed store stays
+            # byte-identical); a grid may be writing it meanwhile.
+            if not self.path.is_file():
+                raise FileNotFoundError(f"{self.path}: no result store")
+            self._conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0,
+                                         isolation_level=None)
+            self._conn.row_factory = sqlite3.Row
+            self._check_readable()
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # isolation_level=None: we issue BEGIN/COMMIT ourselves so a transaction spans
         # exactly what we say (the stdlib's implicit transactions do not cover DELETE+INSERT
@@ -219,7 +233,6 @@ class ResultStore:
         self._conn.row_factory = sqlite3.Row
         self._conn.execute("PRAGMA journal_mode=WAL")
         self._conn.execute("PRAGMA foreign_keys=ON")
-        self._columns: tuple[tuple[str, type], ...] = ()
         self._init_schema()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -235,6 +248,18 @@ class ResultStore:
                 raise RuntimeError(f"{self.path}: schema version {row['value']}, this capo reads {SCHEMA_VERSION}")
             self._add_metric_columns(c)
 
+    def _check_readable(self) -> None:
+        """A read-only store's schema version; the episode columns it has (a missing one reads NULL)."""
+        tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not {"meta", "runs", "episodes"} <= tables:
+            raise RuntimeError(f"{self.path}: not a capo result store (tables: {', '.join(sorted(tables)) or 'none'})")
+        row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        if row is None or int(row["value"]) != SCHEMA_VERSION:
+            raise RuntimeError(f"{self.path}: schema version {None if row is None else row['value']}, "
+                               f"this capo reads {SCHEMA_VERSION}")
+        self._tables = tables
+        self._columns = episode_fields()
+
     def _add_metric_columns(self, c: sqlite3.Connection) -> None:
         """Add the episode columns of metrics the file does not have yet (within a transaction)."""
         have = {r["name"] for r in c.execute("PRAGMA table_info(episodes)")}
@@ -247,7 +272,7 @@ class ResultStore:
     def _ensure_columns(self) -> tuple[tuple[str, type], ...]:
         """The current episode fields, their columns added first if a metric was registered since opening."""
         fields = episode_fields()
-        if fields != self._columns:
+        if fields != self._columns and not self.read_only:
             with self._transaction() as c:
                 self._add_metric_columns(c)
         return fields
@@ -394,8 +419,10 @@ class ResultStore:
                 conds.append(cond)
                 params += p
         kinds, defaults = dict(self._ensure_columns()), episode_defaults()
+        have = {r["name"] for r in self._conn.execute("PRAGMA table_info(episodes)")}
+        columns = ", ".join(f"e.{n}" if n in have else f"NULL AS {n}" for n in kinds)  # read-only: may lack one
         sql = (f"SELECT r.cell_hash, r.scenario, r.planner, r.objective, r.seed, "
-               f"{', '.join('e.' + n for n in kinds)} FROM episodes e JOIN runs r USING (cell_hash) "
+               f"{columns} FROM episodes e JOIN runs r USING (cell_hash) "
                f"WHERE {' AND '.join(conds)} ORDER BY r.scenario, r.planner, r.objective, r.seed, e.episode_seed")
         return [{k: _from_db(kinds.get(k), v, defaults.get(k)) for k, v in dict(r).items()}
                 for r in self._conn.execute(sql, params)]
@@ -443,6 +470,8 @@ class ResultStore:
         ``status`` filters the diagnoses (None: any), ``settings`` keeps those computed with
         exactly these settings. ``metrics`` nulls read back as NaN.
         """
+        if self.read_only and "diagnostics" not in self._tables:
+            return {}  # a store written before the diagnose stage
         where, params = _as_filter("d.status", status) if status is not None else ("1", [])
         sql = (f"SELECT d.* FROM diagnostics d JOIN runs r USING (cell_hash) WHERE r.status = 'done' AND {where} "
                f"ORDER BY d.cell_hash")

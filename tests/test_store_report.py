@@ -443,29 +443,33 @@ def test_protocol_in_every_format(tmp_path: Path) -> None:
     # stores written before the two options hold neither field: the exact defaults
     assert p["weight_refresh"] == ("recomputed every batch",) and p["control_error_every"] == ("every step",)
     assert report.row("idm", "oracle").kind == "baseline" and report.row("idm", "oracle").protocol == {
-        "test_episodes": "40", "test_seed": "0", "k_test_learned": "1", "k_test_oracle": "5",
+        "scenario": "jaywalk", "test_episodes": "40", "test_seed": "0", "k_test_learned": "1", "k_test_oracle": "5",
         "control_error_every": "every step"}
+    assert p["scenario"] == ("jaywalk",)  # every format names the scenario
     (oracle,) = [pc for pc in report.paired["idm"] if pc.objective == "oracle"]
     assert oracle.baseline and oracle.seeds == 2  # known a baseline from its config
     md = to_markdown(report)
     for text in (f"| Training budget | {budget} |", "| Start | pretrained (200 NLL pretraining steps) |",
                  "| Selection rule | auto: the best held-out state", "| K at test, oracle | 5 |",
-                 "| Training seeds | 0, 1 |", "| Test episodes per cell | 40 |"):
+                 "| Training seeds | 0, 1 |", "| Test episodes per cell | 40 |", "| Scenario | jaywalk |"):
         assert text in md, text
     tex = to_latex(report)
     assert rf"Training budget & {budget} \\" in tex and "Start & pretrained (200 NLL pretraining steps)" in tex
-    assert "Selection rule & auto: the best held-out state" in tex
+    assert "Selection rule & auto: the best held-out state" in tex and r"Scenario & jaywalk \\" in tex
     by_obj = {r["objective"]: r for r in csv.DictReader(io.StringIO(to_csv(report)))}
     assert by_obj["cf_max"]["protocol_budget"] == budget and by_obj["cf_max"]["protocol_seeds"] == "0, 1"
     assert by_obj["oracle"]["protocol_budget"] == "" and by_obj["oracle"]["protocol_k_test_oracle"] == "5"
+    assert {r["protocol_scenario"] for r in by_obj.values()} == {"jaywalk"}
     data = json.loads(json.dumps(to_json(report), allow_nan=False))
     assert data["protocol"]["budget"] == {"label": "Training budget", "values": [budget]}
+    assert data["protocol"]["scenario"] == {"label": "Scenario", "values": ["jaywalk"]}
     assert data["tables"]["idm"]["cf_max"]["protocol"]["start"] == "pretrained (200 NLL pretraining steps)"
     from rich.console import Console
     console = Console(file=io.StringIO(), width=200)
     console.print(to_terminal(report))
     text = console.file.getvalue()
     assert "Training budget" in text and "500 steps" in text and "pretrained (200 NLL pretraining steps)" in text
+    assert "Scenario" in text and "jaywalk" in text
 
 
 def test_protocol_of_an_older_store_and_epochs(tmp_path: Path) -> None:
@@ -508,10 +512,11 @@ def test_without_run_configs_the_protocol_says_so() -> None:
     report = build_report(_seed_rows((0,)))
     assert report.protocol is None
     assert "not recorded" in to_markdown(report) and to_json(report)["protocol"] is None
+    assert "| Scenario | jaywalk |" in to_markdown(report)  # from the episode rows
 
 
 def test_plots_written(tmp_path: Path) -> None:
-    from capo.plots import wilson_interval, write_plots
+    from capo.report.plots import wilson_interval, write_plots
 
     lo, hi = wilson_interval(0, 20)
     assert lo == 0.0 and 0 < hi < 0.2
@@ -577,7 +582,7 @@ def test_planner_time_is_shown_not_ranked() -> None:
 
 
 def test_plot_intervals_are_clustered_by_episode() -> None:
-    from capo.plots import _point, effective_n, wilson_interval
+    from capo.report.plots import _point, effective_n, wilson_interval
 
     one, three = build_report(_seed_rows((0,))), build_report(_seed_rows((0, 1, 2)))
     for name in ("success_rate", "collisions", "speed"):

@@ -31,7 +31,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from capo.metrics import METRICS, Metric
-from capo.report import DEGENERATE_MARK, Report, objective_info
+from capo.plugin_info import display_info
+from capo.report.model import Report
+from capo.report.summaries import DEGENERATE_MARK
 
 _Z95 = 1.959963984540054
 
@@ -127,10 +129,10 @@ def _per_objective_plot(report: Report, metrics: Sequence[Metric], path: Path, t
         ax.set_ylabel(_axis_title(metric, rate))
         ax.grid(axis="y", alpha=0.3)
         for i, obj in enumerate(objectives):
-            if not objective_info(obj).ranked:
+            if not display_info(obj).ranked:
                 ax.axvspan(i - 0.5, i + 0.5, color="0.92", zorder=0)  # shade reference predictors
     axes[0].legend(title="planner", fontsize="small")
-    axes[-1].set_xticks(range(len(objectives)), [objective_info(o).label for o in objectives],
+    axes[-1].set_xticks(range(len(objectives)), [display_info(o).label for o in objectives],
                         rotation=30, ha="right")
     axes[0].set_title(title)
     fig.savefig(path, dpi=120)
