@@ -180,8 +180,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_grid(args: argparse.Namespace) -> int:
     from capo.grid import load_grid_config, report_grid, run_grid
-    from capo.plots import write_plots
     from capo.report import to_terminal, write_tables
+    from capo.report.plots import write_plots
 
     cfg = load_grid_config(args.preset, args.set)
     out = Path(args.out)
@@ -224,7 +224,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from capo.grid import report_grid
-    from capo.plots import write_plots
+    from capo.report.plots import write_plots
 
     _require_store(Path(args.dir))
     for path in write_plots(report_grid(Path(args.dir)), Path(args.dir)):
