@@ -120,6 +120,10 @@ def test_checkpoint_trained_on_the_plugin_reloads_and_evaluates_there(crossing_p
     err = elsewhere.stderr.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert "crossing_demo" in err and "jaywalk" in err and "allow_other_scenario" in err
+    asked = _capo("eval", "--scenario", "jaywalk", "--planner", "idm", "--predictor", str(ckpt), "--episodes", "1",
+                  "--json", "--allow-other-scenario")  # built against jaywalk's road and horizon (T = 30)
+    assert asked.returncode == 0, asked.stderr
+    assert json.loads(asked.stdout)["prediction_fallbacks"] == 0
 
 
 def test_save_and_reload_in_process_on_the_plugin(crossing_plugin, tmp_path):

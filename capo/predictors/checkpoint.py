@@ -162,7 +162,8 @@ def load_predictor(path: str | Path, map_location: str | torch.device = "cpu", s
             raise CheckpointError(
                 f"checkpoint {weights} was trained on scenario {target.scenario!r} v{target.scenario_version} "
                 f"({target.split} split) and cannot run on {getattr(scenario, 'scenario', type(scenario).__name__)!r} "
-                f"({'; '.join(differences)}); pass allow_other_scenario=True to build it against that scenario")
+                f"({'; '.join(differences)}); pass allow_other_scenario=True (capo eval --allow-other-scenario) to "
+                "build it against that scenario")
     cls = PREDICTORS.get(meta["predictor"])
     model = cls(scenario=target, **meta["config"])
     state = load_file(str(weights), device=str(map_location))
