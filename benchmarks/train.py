@@ -53,8 +53,8 @@ def epoch(name: str, planner_name: str, data, cfg: TrainConfig) -> tuple[float, 
     planner.plan_many = timer
     model.sample = sampler = Timed(model.sample, training)
     result = train(build_objective(name, planner), model, data, cfg)
-    row = result.log[0]
-    return row["wall_time"], timer.seconds, sampler.seconds, row["planner_calls"]
+    record = result.log[0]
+    return record.wall_time, timer.seconds, sampler.seconds, record.planner_calls
 
 
 def main() -> None:

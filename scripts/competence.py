@@ -36,7 +36,7 @@ from capo.objectives import build_objective
 from capo.predictors.checkpoint import save_predictor
 from capo.registry import PREDICTORS, make_planner
 from capo.scenarios import scenario_config
-from capo.train import TrainConfig, train
+from capo.train import EpochRecord, TrainConfig, train
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -94,15 +94,15 @@ def train_model(name: str, objective_name: str, planner: Any, scenario: Any, dat
     cpu0, steps = time.process_time(), 0
     train_cpu = [0.0]
 
-    def on_epoch(row: dict[str, Any]) -> None:
+    def on_epoch(row: EpochRecord) -> None:
         nonlocal steps
-        steps += row["steps"]
+        steps += row.steps
         train_cpu[0] = time.process_time() - cpu0
-        curve.append({"epoch": row["epoch"], "steps": steps, "nll": row.get("nll", float("nan")),
-                      "heldout_nll": row["heldout_nll"], "test_nll": model_nll(model, test),
-                      "wall_time": row["wall_time"] + row["heldout_time"], "cpu_s": train_cpu[0]})
-        print(f"  {name} epoch {row['epoch']:>2} steps {steps:>4} train {curve[-1]['nll']:8.2f} "
-              f"held-out {row['heldout_nll']:8.2f} test-config {curve[-1]['test_nll']:8.2f} "
+        curve.append({"epoch": row.epoch, "steps": steps, "nll": float("nan") if row.nll is None else row.nll,
+                      "heldout_nll": row.heldout_nll, "test_nll": model_nll(model, test),
+                      "wall_time": row.wall_time + row.heldout_time, "cpu_s": train_cpu[0]})
+        print(f"  {name} epoch {row.epoch:>2} steps {steps:>4} train {curve[-1]['nll']:8.2f} "
+              f"held-out {row.heldout_nll:8.2f} test-config {curve[-1]['test_nll']:8.2f} "
               f"cpu {train_cpu[0]:6.1f} s", flush=True)
 
     result = train(objective, model, data, cfg, on_epoch=on_epoch)
