@@ -16,7 +16,7 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from capo.grid.cells import (
     CELL_THREADS,
@@ -31,7 +31,7 @@ from capo.grid.cells import (
     timed,
 )
 from capo.grid.config import GridConfig
-from capo.grid.executors import make_executor
+from capo.grid.executors import TaskFailure, make_executor, report_progress, report_stage
 from capo.progress import Progress
 
 
@@ -40,7 +40,7 @@ class GridSummary:
     cells: int
     skipped: int
     ran: int
-    failed: list[str]
+    failed: list[str]  # "label: error" of the cells that failed (a crash, the time limit, an exception)
     hashes: list[str]
     wall_s: float
     diagnosed: int = 0  # cells diagnosed by this run (the diagnose stage)
@@ -51,7 +51,10 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
              progress: bool = True, max_cells: int | None = None) -> GridSummary:
     """Run every cell not already done in ``out``'s store.
 
-    ``max_cells`` stops after that many new cells (used to test resumption).
+    Every task runs in a worker process (``workers=0``: in this one) under the time limit
+    ``cfg.cell_timeout_s``; a task past it, or whose worker dies, fails its cells (recorded as
+    failed, so the next run retries them) and the others go on. ``max_cells`` stops after that
+    many new cells (used to test resumption).
     """
     from capo.store import ResultStore
 
@@ -60,6 +63,7 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
     start = time.perf_counter()
     cells = cell_configs(cfg)
     hashes = [c.hash for c in cells]
+    limit = cfg.cell_timeout_s
     with ResultStore(out / "results.sqlite") as store:
         done = store.done_hashes()
         todo = [c for c in cells if c.hash not in done]
@@ -75,31 +79,107 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                 bar.add("cells", "cells", len(todo))
                 bar.add("episodes", "episodes", sum(c.eval.episodes for c in todo))
                 trained = [c for c in todo if c.kind == "trained"]
-                datasets = {dataset_path(c, out): c for c in trained}
-                missing = [c for p, c in datasets.items() if not p.exists()]
-                for path, seconds in ex.map_unordered(timed, [(collect_task, c, str(out)) for c in missing]):
-                    bar.print(f"  dataset {Path(path).name} ({seconds:.0f} s)")
-                    stages.write("collect", path, seconds)
-                starts = {pretrain_path(c, out): c for c in trained if c.train.init == "pretrained"}
-                missing = [c for p, c in starts.items() if not p.exists()]
-                for path, seconds in ex.map_unordered(timed, [(pretrain_task, c, str(out)) for c in missing]):
-                    bar.print(f"  pretrained {Path(path).name} ({seconds:.0f} s)")
-                    stages.write("pretrain", path, seconds)
+                blocked: dict[str, str] = {}  # cell hash -> the error of the collection / pretraining it needs
+                for stage, task, path_of in (("collect", collect_stage_task, dataset_path),
+                                             ("pretrain", pretrain_stage_task, pretrain_path)):
+                    needs = [c for c in trained if c.hash not in blocked
+                             and (stage == "collect" or c.train.init == "pretrained")]
+                    for path, seconds, error, users in _shared_tasks(ex, stage, task, path_of, needs, out, limit):
+                        if error is None:
+                            bar.print(f"  {'dataset' if stage == 'collect' else 'pretrained'} {Path(path).name} "
+                                      f"({seconds:.0f} s)")
+                            stages.write(stage, path, seconds)
+                            continue
+                        bar.print(f"  [red]{stage} failed[/] for {len(users)} cells: {_last_line(error)}")
+                        blocked.update((c.hash, error) for c in users)
                 for c in todo:
                     store.mark_running(c.to_dict())
-                # Episode progress can only be reported from this process.
-                args = [(c, str(out), CELL_THREADS, bar.advancer("episodes")) if ex.in_process else (c, str(out))
-                        for c in todo]
-                for result in ex.map_unordered(run_cell, args):
-                    _record(store, result, failed)
-                    stages.write("train", result.cell.label, result.train_s, cell=result.cell)
-                    stages.write("eval", result.cell.label, result.eval_s, cell=result.cell)
-                    _report_cell(bar, result, counted_episodes=ex.in_process)
+                for c in (c for c in todo if c.hash in blocked):
+                    _record(store, CellResult(c, [], error=blocked[c.hash]), failed, bar)
+                runnable = [c for c in todo if c.hash not in blocked]
+                for i, outcome in ex.map_unordered(cell_task, [(c, str(out)) for c in runnable], limit,
+                                                   on_progress=bar.advancer("episodes")):
+                    result = outcome if isinstance(outcome, CellResult) else CellResult(
+                        runnable[i], [], error=failure_text(outcome, runnable[i], _first_stage(runnable[i])))
+                    _record(store, result, failed, bar)
+                    if result.error is None:
+                        stages.write("train", result.cell.label, result.train_s, cell=result.cell)
+                        stages.write("eval", result.cell.label, result.eval_s, cell=result.cell)
                 diagnosed, diagnose_failed = _diagnose_stage(cfg, cells, store, ex, out, bar, stages)
         finally:
             ex.close()
     return GridSummary(len(cells), skipped, len(todo), failed, hashes, time.perf_counter() - start, diagnosed,
                        diagnose_failed)
+
+
+# ----------------------------------------------------------------------------- tasks and their failures
+
+def collect_stage_task(cell: Cell, root: str) -> tuple[str, float]:
+    """:func:`~capo.grid.cells.collect_task` in a worker: (data set path, seconds)."""
+    report_stage("collect")
+    return timed(collect_task, cell, root)
+
+
+def pretrain_stage_task(cell: Cell, root: str) -> tuple[str, float]:
+    """:func:`~capo.grid.cells.pretrain_task` in a worker: (pretraining path, seconds)."""
+    report_stage("pretrain")
+    return timed(pretrain_task, cell, root)
+
+
+def cell_task(cell: Cell, root: str) -> CellResult:
+    """:func:`~capo.grid.cells.run_cell` in a worker, its stage and finished episodes reported to the driver."""
+    report_stage(_first_stage(cell))
+    return run_cell(cell, root, CELL_THREADS, on_episode_done=report_progress, on_stage=report_stage)
+
+
+def _first_stage(cell: Cell) -> str:
+    return "train" if cell.kind == "trained" else "eval"
+
+
+def describe_plugins(cell: Cell, stage: str, predictor: bool = True) -> str:
+    """The plugins ``stage`` of ``cell`` runs, e.g. ``"planner 'idm', objective 'nll', scenario 'jaywalk'"``;
+    ``predictor=False`` for a task of the planner alone (its diagnostic frames)."""
+    from capo.plugin_info import model_family, pretrain_objective
+
+    what = f"planner {cell.planner!r}"
+    if stage == "pretrain":
+        family = model_family(cell.objective)
+        what += f", predictor {family!r} pretrained with objective {pretrain_objective(family)!r}"
+    elif predictor and stage != "collect":
+        what += f", {'predictor' if cell.kind == 'baseline' else 'objective'} {cell.objective!r}"
+    return f"{what}, scenario {cell.scenario!r}"
+
+
+def failure_text(failure: TaskFailure, cell: Cell, stage: str, predictor: bool = True) -> str:
+    """The stored error of a task of ``cell`` that gave nothing back (``stage``: where it started; the
+    stage it last reported wins); its last line names the stage and the plugins."""
+    stage = failure.stage or stage
+    how = f"raised {failure.message}" if failure.reason == "raised" else failure.message
+    line = f"the {stage} stage of {describe_plugins(cell, stage, predictor)} {how}"
+    return f"{failure.detail.rstrip()}\n{line}" if failure.detail else line
+
+
+def _last_line(error: str) -> str:
+    return error.strip().splitlines()[-1]
+
+
+def _shared_tasks(ex: Any, stage: str, task: Callable[[Cell, str], tuple[str, float]],
+                  path_of: Callable[[Cell, Path], Path], cells: Sequence[Cell], out: Path,
+                  limit: float) -> Iterator[tuple[str, float, str | None, list[Cell]]]:
+    """Run ``task`` once per missing file ``path_of(cell)`` (shared by several cells); yield
+    (path, seconds, error or None, the cells that need it) as they finish."""
+    users: dict[Path, list[Cell]] = {}
+    for c in cells:
+        users.setdefault(path_of(c, out), []).append(c)
+    missing = [group for path, group in users.items() if not path.exists()]
+    for i, outcome in ex.map_unordered(task, [(group[0], str(out)) for group in missing], limit):
+        first = missing[i][0]
+        if isinstance(outcome, TaskFailure):
+            error = failure_text(outcome, first, stage)
+            yield str(path_of(first, out)), 0.0, error, missing[i]
+        else:
+            path, seconds = outcome
+            yield path, seconds, None, missing[i]
 
 
 # ----------------------------------------------------------------------------- the diagnose stage
@@ -125,6 +205,7 @@ def diagnose_frames_task(cell: Cell, root: str, frames: int, seed: int,
 
     Returns (planner, seconds, error); never raises.
     """
+    report_stage("diagnose")
     start = time.perf_counter()
     try:
         import torch
@@ -147,6 +228,7 @@ def diagnose_cell_task(cell: Cell, root: str, frames: int, seed: int, checkpoint
     """:func:`capo.diagnose.diagnose_model` of one done cell: its checkpoint (trained) or its baseline
     predictor (constant velocity with its spread fitted on the planner's training data set
     ``collect``, the grid's first seed's). Never raises: a failure comes back as ``error``."""
+    report_stage("diagnose")
     start = time.perf_counter()
     try:
         import torch
@@ -166,7 +248,7 @@ def diagnose_cell_task(cell: Cell, root: str, frames: int, seed: int, checkpoint
         planner = planner_from_spec(cell.planner_spec)
         metrics = diagnose_model(planner, cell.planner_spec, model, cell.scenario, root, n_frames=frames, seed=seed,
                                  collect=collect, diag=DiagnoseConfig(batch_episodes=batch_episodes))
-        return DiagnosisResult(cell, metrics, time.perf_counter() - start)
+        return DiagnosisResult(cell, metrics.as_dict(), time.perf_counter() - start)
     except Exception:  # noqa: BLE001 - one failing diagnosis must not end the grid; it is recorded
         return DiagnosisResult(cell, None, time.perf_counter() - start, traceback.format_exc())
 
@@ -189,8 +271,12 @@ def _diagnose_stage(cfg: GridConfig, cells: Sequence[Cell], store: Any, ex: Any,
     for c in todo:
         first.setdefault(c.planner, c)
     frame_errors: dict[str, str] = {}
-    for planner, seconds, error in ex.map_unordered(
-            diagnose_frames_task, [(c, str(out), n, cfg.diagnose.seed, batch) for c in first.values()]):
+    firsts = list(first.values())
+    for i, outcome in ex.map_unordered(diagnose_frames_task, [(c, str(out), n, cfg.diagnose.seed, batch)
+                                                              for c in firsts], cfg.cell_timeout_s):
+        if isinstance(outcome, TaskFailure):
+            outcome = (firsts[i].planner, 0.0, failure_text(outcome, firsts[i], "diagnose", predictor=False))
+        planner, seconds, error = outcome
         stages.write("diagnose", f"{planner} frames", seconds, planner=planner)
         if error is not None:
             frame_errors[planner] = error
@@ -207,7 +293,9 @@ def _diagnose_stage(cfg: GridConfig, cells: Sequence[Cell], store: Any, ex: Any,
         ckpt = store.artifacts(c.hash).get("checkpoint", {}).get("path") if c.kind == "trained" else None
         args.append((c, str(out), n, cfg.diagnose.seed, ckpt, collect, batch))
     count = 0
-    for result in ex.map_unordered(diagnose_cell_task, args):
+    for i, outcome in ex.map_unordered(diagnose_cell_task, args, cfg.cell_timeout_s):
+        result = outcome if isinstance(outcome, DiagnosisResult) else DiagnosisResult(
+            args[i][0], None, 0.0, failure_text(outcome, args[i][0], "diagnose"))
         count += _record_diagnosis(store, result, settings, failures, bar)
         stages.write("diagnose", result.cell.label, result.wall_s, cell=result.cell)
     return count, failures
@@ -251,25 +339,19 @@ class StageLog:
             f.write(json.dumps(entry) + "\n")
 
 
-def _record(store: Any, result: CellResult, failed: list[str]) -> None:
+def _record(store: Any, result: CellResult, failed: list[str], bar: Progress) -> None:
+    """Write one cell's outcome to the store and the progress display."""
     config = result.cell.to_dict()
+    bar.advance("cells")
     if result.error is None:
         store.finish(config, result.rows, result.train_log, result.artifacts, result.wall_s)
-    else:
-        store.mark_failed(config, result.error)
-        failed.append(f"{result.cell.label}: {result.error.strip().splitlines()[-1]}")
-
-
-def _report_cell(bar: Progress, result: CellResult, counted_episodes: bool) -> None:
-    bar.advance("cells")
-    if not counted_episodes:
-        bar.advance("episodes", result.cell.eval.episodes)
-    if result.error:
-        bar.print(f"  [red]failed[/] {result.cell.label}")
-    else:
         coll = sum(r["outcome"] == "collision" for r in result.rows)
         bar.print(f"  done {result.cell.label}: {coll} collisions in {len(result.rows)} episodes "
                   f"({result.wall_s:.0f} s)")
+    else:
+        store.mark_failed(config, result.error)
+        failed.append(f"{result.cell.label}: {_last_line(result.error)}")
+        bar.print(f"  [red]failed[/] {result.cell.label}: {_last_line(result.error)}")
 
 
 def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str | None = None) -> Any:
@@ -283,7 +365,7 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str |
     from capo.report import REFERENCE_OBJECTIVE, build_report
     from capo.store import ResultStore
 
-    with ResultStore(Path(out) / "results.sqlite") as store:
+    with ResultStore(Path(out) / "results.sqlite", read_only=True) as store:
         rows = store.episodes()
         runs = store.runs(status="done")
         if hashes is not None:
@@ -299,4 +381,5 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str |
 
 
 __all__ = ["GridSummary", "DiagnosisResult", "run_grid", "report_grid", "diagnose_settings", "diagnose_frames_task",
-           "diagnose_cell_task"]
+           "diagnose_cell_task", "collect_stage_task", "pretrain_stage_task", "cell_task", "describe_plugins",
+           "failure_text"]
