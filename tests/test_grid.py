@@ -136,3 +136,15 @@ def test_process_pool_gives_the_local_rows(reference, tmp_path):
     summary = run_grid(load_grid_config("smoke", SMOKE), out, workers=2, progress=False)
     assert not summary.failed, summary.failed
     _same(_rows(out), _rows(reference))
+
+
+def test_the_time_limit_is_a_grid_field_outside_every_cell_hash():
+    default = load_grid_config("smoke")
+    assert default.cell_timeout_s >= 3600.0  # generous: hours
+    short = load_grid_config("smoke", ["cell_timeout_s=2.5"])
+    assert short.cell_timeout_s == 2.5 and load_grid_config("smoke", ["cell_timeout_s=0"]).cell_timeout_s == 0.0
+    assert [c.hash for c in cell_configs(short)] == [c.hash for c in cell_configs(default)]
+    with pytest.raises(ConfigError, match="cell_timeout_s"):
+        load_grid_config("smoke", ["cell_timeout_s=-1"])
+    with pytest.raises(ConfigError, match="cell_timeout_s"):
+        load_grid_config("smoke", ["cell_timeout_s=soon"])
