@@ -107,7 +107,8 @@ def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path
     monkeypatch.setattr(driver, "diagnose_cell_task", flaky)
     from capo.cli import main
 
-    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet", *TINY]) == 1
+    # --workers 0: the tasks run in this process, where the monkeypatch is
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "0", "--quiet", *TINY]) == 1
     printed = capsys.readouterr().out
     assert "0 run, 0 failed" in printed and "diagnose failed: idm/cf_max/s0: RuntimeError: boom" in printed
     with ResultStore(out / "results.sqlite") as store:

@@ -97,6 +97,7 @@ def _worker_main(conn: Any, parent_pid: int) -> None:
     or ``("raised", traceback)``.
     """
     global _reporter
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's: it stops the workers
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
 
     def send(kind: str, value: Any) -> None:
@@ -324,8 +325,6 @@ def _ray_task(events: Any, key: str, fn: Callable[..., Any], args: tuple[Any, ..
 
 class RayExecutor:
     """Ray tasks on a local Ray started here, or on an existing cluster (``address``)."""
-
-    in_process = False
 
     def __init__(self, workers: int = 1, address: str | None = None) -> None:
         try:
