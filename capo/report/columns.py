@@ -9,8 +9,10 @@ build their columns here:
   (the metrics stay defined there; a registered metric becomes a column);
 - :func:`paired_columns`: the quantities compared between paired arms (a binary outcome
   in percentage points, or a per-episode mean in the metric's unit);
-- :data:`WEIGHT_COLUMNS`: the weighted objectives' training-log terms;
-- :data:`DIAGNOSTIC_COLUMNS`: the open-loop metrics of the grid's diagnose stage;
+- :data:`WEIGHT_COLUMNS`: the weighted objectives' training-log terms (fields of
+  :class:`capo.train.EpochRecord`);
+- :data:`DIAGNOSTIC_COLUMNS`: the open-loop metrics of the grid's diagnose stage (the metric
+  fields of :class:`capo.diagnose.DiagnosticMetrics`);
 - :data:`PROTOCOL_COLUMNS` (in :mod:`capo.report.protocol`): the protocol settings.
 """
 
@@ -18,11 +20,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
-from capo.metrics import METRICS, Metric
+from capo.diagnose import DiagnosticMetrics
+from capo.metrics import METRICS, FieldInfo, Metric
 from capo.plugin_info import latex_escape
+from capo.train import EpochRecord
 
 _ARROW = {True: "↑", False: "↓"}
 _ARROW_TEX = {True: r" $\uparrow$", False: r" $\downarrow$"}
@@ -147,29 +151,23 @@ def paired_columns(names: Sequence[str] = PAIRED_DEFAULT) -> tuple[Column, ...]:
     return tuple(paired_column(n) for n in names if metric_of.get(n, n) in METRICS)
 
 
-# The weighted objectives' training-log terms (last held-out scoring of each seed; not ranked).
-WEIGHT_COLUMNS: tuple[Column, ...] = (
-    Column("event_lift", "Event lift", "Event lift", "Lift", show_inf=True,
-           doc="pooled event lift of the planner-derived weights"),
-    Column("w_ess", "ESS", "ESS", show_inf=True, doc="Kish effective sample size as a fraction of the agents"),
-    Column("w_zero_frac", "Zero w. %", r"Zero w. \%", "Zero %", scale=100.0, digits=1, show_inf=True,
-           doc="share of zero weights"),
-)
+def field_column(info: FieldInfo, **overrides: Any) -> Column:
+    """The column of a typed record's field (its :class:`capo.metrics.FieldInfo`), with ``overrides``."""
+    column = Column(info.key, info.label, info.latex, info.short, info.unit, info.scale, info.digits, info.digits + 1,
+                    info.higher_is_better, doc=info.doc)
+    return replace(column, **overrides)
 
-# The open-loop metrics of capo.diagnose.diagnose (all lower is better); "%" columns are rates.
+
+# The weighted objectives' training-log terms shown beside the metrics (last held-out scoring of each
+# seed; not ranked), as capo.train.EpochRecord declares them. Their headers name the unit ("Zero w. %"),
+# so the values print bare.
+WEIGHT_COLUMNS: tuple[Column, ...] = tuple(
+    field_column(EpochRecord.info(key), short=None, unit="", show_inf=True)
+    for key in ("event_lift", "w_ess", "w_zero_frac"))
+
+# The open-loop metrics of capo.diagnose.DiagnosticMetrics (all lower is better; a rate stored as a fraction).
 DIAGNOSTIC_COLUMNS: tuple[Column, ...] = tuple(
-    Column(key, label, latex, short_label(label), unit=unit, scale=100.0 if unit == "%" else 1.0, digits=digits,
-           se_digits=digits + 1, higher_is_better=False, ranked=True)
-    for key, label, latex, unit, digits in (
-        ("nll", "NLL", "NLL", "nats", 2),
-        ("ade", "ADE", "ADE", "m", 2),
-        ("fde", "FDE", "FDE", "m", 2),
-        ("min_ade", "minADE10", r"minADE$_{10}$", "m", 2),
-        ("phantom_brake_rate", "Phantom brake", "Phantom brake", "%", 1),
-        ("missed_brake_rate", "Missed brake", "Missed brake", "%", 1),
-        ("weighted_nll", "w-NLL", r"$w$-NLL", "nats", 2),
-        ("weighted_ade", "w-ADE", r"$w$-ADE", "m", 2),
-    ))
+    field_column(f, short=f.short or short_label(f.label), ranked=True) for f in DiagnosticMetrics.metrics())
 DIAGNOSTIC_KEYS = tuple(c.key for c in DIAGNOSTIC_COLUMNS)
 
 
