@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Commit a growing result store (issue 11: "commit the store as it grows") without stopping the run:
+# Commit a growing result store without stopping the run that writes it:
 # checkpoint the WAL into the main file from a second connection, check the copy git stores, commit.
 #   scripts/commit_store.sh results/paper "paper preset: idm seeds 0-1 done"
 set -euo pipefail
