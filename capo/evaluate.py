@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Callable, Protocol, Sequence
 
 import torch
@@ -30,9 +30,10 @@ log = logging.getLogger("capo")
 
 
 def road_spec(cfg: ScenarioConfig) -> RoadSpec:
-    """The planners' view of the scenario's road: ``cfg.road()`` must give every ``RoadSpec`` field, no other."""
+    """The planners' view of the scenario's road: ``cfg.road()`` must give every ``RoadSpec`` field, no other
+    (the operating point, ``RoadSpec.OPERATING_POINT``, is the evaluation's: ``run_episodes(cruise_speed=...)``)."""
     road = dict(cfg.road())
-    known = [f.name for f in fields(RoadSpec)]
+    known = [f.name for f in fields(RoadSpec) if f.name not in RoadSpec.OPERATING_POINT]
     missing, unknown = [k for k in known if k not in road], sorted(set(road) - set(known))
     if missing or unknown:
         parts = ([f"lacks {', '.join(missing)}"] if missing else []) + ([f"has unknown {', '.join(unknown)}"]
@@ -192,7 +193,8 @@ class Recorder(Protocol):
 
 def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, seeds: Sequence[int], k: int,
                  on_episode_done: Callable[[int], None] | None = None,
-                 recorder: Recorder | None = None, control_error_every: int = 1) -> list[dict[str, Any]]:
+                 recorder: Recorder | None = None, control_error_every: int = 1,
+                 cruise_speed: float | None = None) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
     Row keys: :func:`capo.metrics.episode_fields` (``episode_seed, outcome, steps,
@@ -208,9 +210,12 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     scored step; a subsample is an unbiased estimate of the episode's mean over steps, and
     the driving is unchanged (for a planner without state between calls; the MPC's warm start
     then chains fewer solves, so its controls differ at round-off).
+
+    ``cruise_speed`` [m/s]: the ego's desired speed (``RoadSpec.cruise_speed``, at most the road's
+    limit), given to the planners in their road; None: the limit (the road as the scenario gives it).
     """
     sim = cfg.simulation(seeds)
-    road = road_spec(cfg)
+    road = road_spec(cfg) if cruise_speed is None else replace(road_spec(cfg), cruise_speed=cruise_speed)
     episode_keys = torch.as_tensor(list(seeds), dtype=torch.int64)  # [E] keys of the prediction noise
     n, horizon, dt = len(seeds), cfg.future_steps, cfg.dt
     acc = _Accumulator(n)

@@ -38,16 +38,33 @@ class RoadSpec:
     The ego drives along ``y = lane_center`` towards +x; an agent conflicts with it when its disc
     of ``agent_radius`` overlaps the ego's band ``lane_center +- ego_width / 2`` (plus the
     planner's lateral margin: :meth:`band`) ahead of the front bumper. ``speed_limit`` is the
-    speed the planners cruise at on a free road; ``dt`` is the step of the futures they are given.
-    The defaults are the jaywalking scenario's.
+    legal limit the simulation enforces; ``cruise_speed`` is the operating point, the speed the
+    ego aims for on a free road (``None``: the limit), which the evaluation sets and the scenario
+    does not give (:attr:`OPERATING_POINT`); planners read :attr:`target_speed`. ``dt`` is the
+    step of the futures they are given. The defaults are the jaywalking scenario's.
     """
+
+    # fields the evaluation sets for a run, not part of a scenario's road()
+    OPERATING_POINT: ClassVar[tuple[str, ...]] = ("cruise_speed",)
 
     lane_center: float = 1.75  # [m] y of the ego lane centre
     ego_length: float = 4.5  # [m] front bumper to rear bumper
     ego_width: float = 1.8  # [m]
     agent_radius: float = 0.3  # [m] radius of an agent's disc
-    speed_limit: float = 20.1168  # [m/s] cruise speed on a free road
+    speed_limit: float = 20.1168  # [m/s] legal limit, enforced by the simulation
     dt: float = 0.1  # [s] step of the predicted futures
+    cruise_speed: float | None = None  # [m/s] desired speed on a free road, 0 < cruise_speed <= speed_limit
+
+    def __post_init__(self) -> None:
+        c = self.cruise_speed
+        if c is not None and not 0.0 < float(c) <= self.speed_limit:  # NaN fails too
+            raise ValueError(f"RoadSpec.cruise_speed must be a speed in (0, speed_limit = {self.speed_limit:g}] m/s "
+                             f"(or None for the limit), got {c!r}")
+
+    @property
+    def target_speed(self) -> float:
+        """[m/s] the speed the planners aim for on a free road: ``cruise_speed``, or the limit when unset."""
+        return self.speed_limit if self.cruise_speed is None else float(self.cruise_speed)
 
     def band(self, lateral_margin: float) -> tuple[float, float]:
         """y-interval in which an agent conflicts with the ego path, [m]."""
@@ -157,7 +174,8 @@ class Planner(abc.ABC):
     planner's own fallback (reported by ``plan_report`` and counted in
     ``internal_fallbacks``) and ``record(solves=..., ...)`` adds to the statistics.
 
-    ``differentiable`` says whether ``plan`` is torch-differentiable in ``futures``.
+    ``differentiable`` says whether ``plan`` is torch-differentiable in ``futures``;
+    ``honours_cruise_speed`` whether it aims for ``inp.road.target_speed`` on a free road.
     Planners are pure functions of their input and configuration; an optimiser may keep
     a warm start, but its answer must not depend on call order beyond solver tolerance.
 
@@ -170,6 +188,8 @@ class Planner(abc.ABC):
     """
 
     differentiable: ClassVar[bool] = False
+    # whether the planner aims for road.target_speed (the cruise speed) rather than the limit
+    honours_cruise_speed: ClassVar[bool] = False
     stats_type: ClassVar[type[PlannerStats]] = PlannerStats
 
     def __new__(cls, *args: Any, **kwargs: Any) -> Planner:
@@ -305,6 +325,7 @@ class PluginPlanner(Planner):
                             f"{type(inner).__name__} lacks {', '.join(missing) or 'a callable plan'}")
         self.inner = inner
         self.differentiable = bool(inner.differentiable)  # type: ignore[misc]  (per instance here)
+        self.honours_cruise_speed = bool(getattr(inner, "honours_cruise_speed", False))  # type: ignore[misc]
         self._plan_many = getattr(inner, "plan_many", None)
         self._gradient = getattr(inner, "control_gradient", None)
         self._inner_spec = getattr(inner, "spec", None)

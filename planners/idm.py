@@ -28,15 +28,17 @@ class IDMConfig:
 
 
 class IDMPlanner(Planner):
-    """IDM: free-road term towards the speed limit, interaction term to the closest predicted conflict.
+    """IDM: free-road term towards the cruise speed, interaction term to the closest predicted conflict.
 
     ``a = a_max [1 - (v / v0)^delta - (s*(v) / s)^2]``, ``s* = s0 + v T + v^2 / (2 sqrt(a_max b))``,
-    with ``s`` the gap to the closest point of any agent, sample or time in the ego's path.
+    with ``s`` the gap to the closest point of any agent, sample or time in the ego's path and
+    ``v0 = road.target_speed`` (the cruise speed, by default the limit).
     At rest in front of a static obstacle the equilibrium gap is ``s0``.
     Differentiable almost everywhere in the futures' x coordinates.
     """
 
     differentiable: ClassVar[bool] = True
+    honours_cruise_speed: ClassVar[bool] = True
 
     def __init__(self, config: IDMConfig | None = None, **overrides: Any) -> None:
         self.config = IDMConfig(**{**asdict(config or IDMConfig()), **overrides})
@@ -49,7 +51,7 @@ class IDMPlanner(Planner):
         c = self.config
         dtype = inp.futures.dtype
         v = inp.ego[:, 1].to(dtype).clamp_min(0.0)
-        v0 = inp.road.speed_limit
+        v0 = inp.road.target_speed
         gap = closest_conflict(inp, c.lateral_margin).to(dtype)
         free = 1.0 - (v / v0) ** c.delta
         s_star = c.min_gap + v * c.time_headway + v**2 / (2.0 * (c.max_accel * c.comfort_decel) ** 0.5)

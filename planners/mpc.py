@@ -112,7 +112,8 @@ class _QP:
         rows.append((a[0] + sig_j, a_prev - c.j_max * dt, OSQP_INF))
         for k in range(1, h):
             rows.append((a[k] - a[k - 1], -c.j_max * dt, c.j_max * dt))
-        v_cap = ca.fmax(v_ref + c.speed_tolerance, v0)  # a = 0 is always feasible
+        # the hard bound is the legal limit, which t_stop is valid for; the cruise speed enters as v_ref only
+        v_cap = ca.fmax(speed_limit + c.speed_tolerance, v0)  # a = 0 is always feasible
         for k in range(h):
             rows.append((v[k], 0, v_cap))
         for k in range(h):
@@ -308,7 +309,7 @@ class _Result:
 
 
 class MPCPlanner(Planner):
-    """Longitudinal MPC: track the speed limit, stay behind every predicted conflict (time-indexed, soft).
+    """Longitudinal MPC: track the cruise speed, stay behind every predicted conflict (time-indexed, soft).
 
     State ``(s, v)``: ego front-bumper displacement from now (m) and speed; input ``a_k``; exact
     double-integrator steps of ``dt = road.dt`` over ``H = T`` steps (the prediction length):
@@ -317,13 +318,16 @@ class MPCPlanner(Planner):
     ``sum_k w_v (v_k - v_ref)^2 + w_a a_k^2 + w_j ((a_k - a_{k-1}) / dt)^2 + sum_i w_s sigma_i + w_s2 sigma_i^2``
 
     subject to ``a_min <= a_k <= a_max``, ``|a_k - a_{k-1}| <= j_max dt`` (the first step soft with
-    ``sigma_j``, ``a_{-1}`` = ego's last acceleration clipped into bounds), ``0 <= v_k <= max(v_ref +
+    ``sigma_j``, ``a_{-1}`` = ego's last acceleration clipped into bounds), ``0 <= v_k <= max(v_limit +
     tol, v_0)`` and, with ``D_t`` the closest conflict over agents and samples at step ``t`` (0 = now)
     and ``D'_t = min_{t' <= t} D_{t'}`` (sticky: once predicted in the path, a point blocks the rest of
     the horizon), ``s_t <= D'_t - min_gap + sigma_t`` for ``t = 1..H`` and the linear terminal row
     ``s_H + t_stop v_H <= D'_H - min_gap + sigma_T``, ``t_stop = v_limit / (2 b)``: since
     ``v^2 / (2b) <= v t_stop`` for ``0 <= v <= v_limit`` the ego can still stop before the conflict
     braking at ``b``. Rows with ``D'_t`` = NO_CONFLICT are inactive (infinite bound). Returns ``a_0``.
+    ``v_ref = road.target_speed`` (the cruise speed, by default the limit) is a parameter of the cost
+    only: the speed bound and ``t_stop`` stay at the legal limit, so one QP per limit serves every
+    cruise speed and the terminal row stays valid for every speed the bound admits.
 
     Solver: the states are kept with dynamics rows (sparse KKT; on the condensed, dense form OSQP
     needs more iterations and more time, see ``benchmarks/mpc.py``). Each scene is solved
@@ -347,6 +351,7 @@ class MPCPlanner(Planner):
     """
 
     differentiable: ClassVar[bool] = False
+    honours_cruise_speed: ClassVar[bool] = True
     stats_type: ClassVar[type[PlannerStats]] = MPCStats
 
     def __init__(self, config: MPCConfig | None = None, **overrides: Any) -> None:
@@ -381,7 +386,7 @@ class MPCPlanner(Planner):
             d = torch.cummin(d, dim=1).values[:, 1:]  # sticky D'_1..D'_H
             d = torch.where(d >= NO_CONFLICT, torch.full_like(d, OSQP_INF), d)
             ego = inp.ego.detach().to(torch.float64)
-            v_ref = torch.full_like(ego[:, 1], inp.road.speed_limit)
+            v_ref = torch.full_like(ego[:, 1], inp.road.target_speed)
             head = torch.stack([ego[:, 1].clamp_min(0.0), ego[:, 2], v_ref], 1)
             return torch.cat([head, d], dim=1).cpu().numpy()
 

@@ -334,3 +334,58 @@ def test_mpc_failed_solve_is_reported_per_scene():
     report = planner.plan_report(both)
     assert report.fallback.tolist() == [True, True] and planner.stats().internal_fallbacks == 2
     assert planner.stats().solves == 1  # the NaN scene is not sent to OSQP
+
+
+# --- the cruise speed (RoadSpec.cruise_speed) --------------------------------------------------
+
+
+def mean_speed_on_empty_road(planner, road: RoadSpec, steps: int = 300) -> float:
+    """Closed loop on an empty road from the limit (as the simulations start), speed capped at the limit: mean m/s."""
+    x, v, a, total = 0.0, road.speed_limit, 0.0, 0.0
+    agents, mask = torch.zeros(1, 1, 2), torch.zeros(1, 1, dtype=torch.bool)
+    futures = torch.zeros(1, 1, 1, 30, 2)
+    for _ in range(steps):
+        u = float(planner.plan(PlannerInput(torch.tensor([[x, v, a]]), agents, futures, mask, road))[0])
+        v_new = max(0.0, min(road.speed_limit, v + u * road.dt))
+        a, x, total, v = (v_new - v) / road.dt, x + 0.5 * (v + v_new) * road.dt, total + 0.5 * (v + v_new), v_new
+    return total / steps
+
+
+def test_a_lower_cruise_speed_gives_a_lower_mean_speed_on_an_empty_road(planner):
+    if not planner.honours_cruise_speed:
+        pytest.skip(f"{type(planner).__name__} declares honours_cruise_speed = False")
+    speeds = [mean_speed_on_empty_road(planner, replace(ROAD, cruise_speed=c)) for c in (8.0, 14.0)]
+    speeds.append(mean_speed_on_empty_road(planner, ROAD))
+    assert speeds[0] < speeds[1] < speeds[2], f"mean speeds at cruise 8, 14 m/s and the limit: {speeds}"
+    assert speeds[0] < 8.0 + 0.5 * (ROAD.speed_limit - 8.0), "does not come down towards a cruise speed of 8 m/s"
+
+
+def test_the_cruise_speed_at_the_limit_plans_what_the_unset_one_does(planner):
+    inp = scene(b=6, seed=7)
+    at_limit = replace(inp, road=replace(ROAD, cruise_speed=ROAD.speed_limit))
+    assert torch.equal(planner.plan(at_limit), planner.plan(inp))
+
+
+def test_builtins_honour_the_cruise_speed_and_plain_plugins_do_not_by_default():
+    for name in ("idm", "stopper", "mpc"):
+        assert make_planner(name).honours_cruise_speed
+    assert not as_planner(_Brake()).honours_cruise_speed
+
+    class _Cruising(_Brake):
+        honours_cruise_speed = True
+
+    assert as_planner(_Cruising()).honours_cruise_speed
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, ROAD.speed_limit + 0.1, math.nan])
+def test_road_refuses_a_cruise_speed_outside_zero_to_the_limit(bad):
+    with pytest.raises(ValueError, match="cruise_speed"):
+        RoadSpec(cruise_speed=bad)
+    assert RoadSpec().target_speed == ROAD.speed_limit and RoadSpec(cruise_speed=12).target_speed == 12.0
+
+
+def test_the_stopper_slows_towards_a_cruise_speed_below_its_speed():
+    stopper = make_planner("stopper")
+    fast = replace(empty_road(15.0), road=replace(ROAD, cruise_speed=10.0))
+    assert float(stopper.plan(fast)[0]) == -stopper.config.cruise_accel
+    assert float(stopper.plan(replace(fast, road=ROAD))[0]) == stopper.config.cruise_accel  # below the limit

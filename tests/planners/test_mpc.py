@@ -140,7 +140,7 @@ def reference(inp: PlannerInput, c: MPCConfig) -> tuple[float, float]:
     geq(diff, none, jdt)  # interior jerk, both sides
     geq(-diff, none, jdt)
     geq(mv, none, v0)  # v >= 0
-    geq(-mv, none, max(vl + c.speed_tolerance, v0) - v0)  # v <= max(v_ref + tol, v0)
+    geq(-mv, none, max(vl + c.speed_tolerance, v0) - v0)  # v <= max(v_limit + tol, v0)
     for t in np.flatnonzero(dmin < NO_CONFLICT):  # s_t - sigma_t <= D'_t - min_gap
         geq(-ms[t], only(t), dmin[t] - c.min_gap - (t + 1) * dt * v0)
     if dmin[-1] < NO_CONFLICT:  # s_H + t_stop v_H - sigma_T <= D'_H - min_gap
