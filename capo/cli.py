@@ -1,4 +1,5 @@
-"""The ``capo`` command line: planners, scenarios, eval, diagnose, render, collect, train, grid, table, plot."""
+"""The ``capo`` command line: planners, scenarios, eval, diagnose, render, collect, train, grid, table, plot, and the
+studies over stores: sweep, option-effect, compare-stores, speed-adjusted."""
 
 from __future__ import annotations
 
@@ -192,7 +193,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
     plots = write_plots(report, out) if report.planners else []
     from rich.console import Console
 
-    Console().print(to_terminal(report))
+    Console().print(to_terminal(report, full_tables=str(out / "table.md")))
     print(f"{summary.cells} cells: {summary.skipped} already done, {summary.ran} run, {len(summary.failed)} failed "
           f"in {summary.wall_s:.0f} s; tables and {len(plots)} plots in {out}/")
     for line in summary.failed:
@@ -232,6 +233,115 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep_run(args: argparse.Namespace) -> int:
+    from capo.report.sweep_run import run_sweep
+
+    return run_sweep(Path(args.out), Path(args.paper) if args.paper else None, args.preset, args.planners,
+                     args.sizes, args.fractions, args.workers, args.arm, args.reference, args.diagnose,
+                     args.dry_run, args.set)
+
+
+def cmd_sweep_report(args: argparse.Namespace) -> int:
+    from capo.report.sweep import write_sweep
+
+    print(write_sweep(args.stores, Path(args.out), args.arm, args.reference, args.planners, args.resamples,
+                      args.level, args.seed))
+    print(f"wrote {args.out}/sweep.md, sweep.csv, sweep.json, sweep.png")
+    return 0
+
+
+def cmd_option_effect(args: argparse.Namespace) -> int:
+    from capo.report.markdown import md_table
+    from capo.report.option_effect import effect_summary, effect_table, option_effects
+
+    effects = option_effects(args.old, args.new, args.planner)
+    if not effects:
+        print("the stores have no (planner, objective) arm in common")
+        return 2
+    if args.markdown:
+        print(md_table(effect_table(effects), heading=False))
+    else:
+        from rich.console import Console
+
+        from capo.report.terminal import fitted
+
+        Console().print(fitted(effect_table(effects)))
+    print(f"\n{effect_summary(effects)}")
+    return 0
+
+
+def cmd_compare_stores(args: argparse.Namespace) -> int:
+    from capo.report.compare_stores import compare_stores
+
+    result = compare_stores(args.first, args.second, args.planner)
+    print("\n".join(result.lines()))
+    return result.status
+
+
+def cmd_speed_adjusted(args: argparse.Namespace) -> int:
+    from capo.report.speed import speed_adjusted_lines
+
+    print("\n".join(speed_adjusted_lines(args.store, args.planner, args.objectives)))
+    return 0
+
+
+def _add_study_commands(sub: Any) -> None:
+    """The commands over existing stores: the size sweep, an option's effect, two stores, matched speed."""
+    from capo.report.sweep import ARM, PLANNERS, REFERENCE
+
+    sweep = sub.add_parser("sweep", help="training-set size sweep: run it (grid per size), report it (paired "
+                                         "differences against the reference per size)")
+    steps = sweep.add_subparsers(dest="step", required=True)
+    r = steps.add_parser("run", help="run the preset's grid per planner and size into one store (resumable)")
+    r.add_argument("--out", default="results/sweep", help="the sweep's store directory")
+    r.add_argument("--paper", default="results/paper",
+                   help="the full-size store whose datasets are reused ('' = none)")
+    r.add_argument("--preset", default="paper")
+    r.add_argument("--planners", nargs="+", default=list(PLANNERS))
+    r.add_argument("--sizes", nargs="+", type=int, default=[], help="absolute train.max_frames values")
+    r.add_argument("--fractions", nargs="+", type=float, default=[0.25, 0.5],
+                   help="fractions of each planner's smallest dataset (ignored with --sizes)")
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--arm", default=ARM)
+    r.add_argument("--reference", default=REFERENCE)
+    r.add_argument("--diagnose", action="store_true", help="keep the grid's diagnose stage")
+    r.add_argument("--dry-run", action="store_true", help="print the commands, run and link nothing")
+    r.add_argument("--set", nargs="*", default=[], metavar="field=value", help="more grid overrides")
+    r.set_defaults(func=cmd_sweep_run)
+    r = steps.add_parser("report", help="the size table (sweep.md/.csv/.json) and plot (sweep.png) of stores")
+    r.add_argument("stores", nargs="+", help="store directories (or results.sqlite files)")
+    r.add_argument("--out", required=True)
+    r.add_argument("--arm", default=ARM)
+    r.add_argument("--reference", default=REFERENCE)
+    r.add_argument("--planners", nargs="+", default=list(PLANNERS), help="expected planners (missing ones are listed)")
+    r.add_argument("--resamples", type=int, default=2000)
+    r.add_argument("--level", type=float, default=0.95)
+    r.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    r.set_defaults(func=cmd_sweep_report)
+
+    p = sub.add_parser("option-effect", help="what an option changed: two stores of one grid, paired arm by arm "
+                                             "(new - old on the same seeds and test episodes)")
+    p.add_argument("old", help="store directory or results.sqlite")
+    p.add_argument("new")
+    p.add_argument("--planner", default=None)
+    p.add_argument("--markdown", action="store_true", help="a Markdown table (else a terminal table)")
+    p.set_defaults(func=cmd_option_effect)
+
+    p = sub.add_parser("compare-stores", help="are two stores' common done cells identical (episode rows, "
+                                              "datasets, checkpoints)? exit 0 yes, 1 no, 2 none in common")
+    p.add_argument("first", help="store directory or results.sqlite")
+    p.add_argument("second")
+    p.add_argument("--planner", default=None, help="compare this planner's cells only")
+    p.set_defaults(func=cmd_compare_stores)
+
+    p = sub.add_parser("speed-adjusted", help="collisions at matched speed: a cell-level fit of the collision "
+                                              "rate on mean speed and the objective")
+    p.add_argument("store", help="store directory or results.sqlite")
+    p.add_argument("--planner", nargs="*", default=None)
+    p.add_argument("--objectives", nargs="+", default=["nll", "cf_max"], help="the first is the reference")
+    p.set_defaults(func=cmd_speed_adjusted)
+
+
 def _require_store(directory: Path) -> None:
     if not (directory / "results.sqlite").exists():
         raise FileNotFoundError(f"{directory} holds no results.sqlite (run `capo grid --out {directory}` first)")
@@ -241,6 +351,48 @@ def _add_common(p: argparse.ArgumentParser, split: bool = True) -> None:
     if split:
         p.add_argument("--split", default="test", choices=["train", "test"], help="scenario configuration")
     p.add_argument("--scenario", default="jaywalk", help="registered scenario (see `capo scenarios`)")
+
+
+def grid_fields_help() -> str:
+    """The ``field=value`` overrides of ``capo grid``: an example and every field, read from the config classes."""
+    import dataclasses
+    import textwrap
+    import typing
+
+    from capo.grid.config import GridConfig, preset_names
+
+    hints = typing.get_type_hints(GridConfig)
+    top, sections = [], []
+    for f in dataclasses.fields(GridConfig):
+        cls = hints[f.name]
+        if dataclasses.is_dataclass(cls):
+            names = ", ".join(g.name for g in dataclasses.fields(cls) if g.init)
+            sections.append(textwrap.fill(f"{f.name}.*: {names} ({cls.__module__}.{cls.__name__})", 78,
+                                          initial_indent="  ", subsequent_indent="    "))
+        else:
+            top.append(f.name)
+    return "\n".join([
+        "overrides: field=value after the options; VALUE is a TOML literal (a bare",
+        "word is a string); a dotted name sets a field of a section, e.g.",
+        "  capo grid --preset smoke eval.episodes=50 'planners=[\"idm\"]' seeds=[0,1]",
+        "",
+        "fields (documented on capo.grid.config.GridConfig and the classes named;",
+        f"the presets {', '.join(preset_names())} are capo/presets/<name>.toml):",
+        textwrap.fill(", ".join(top), 78, initial_indent="  ", subsequent_indent="  "),
+        *sections])
+
+
+class _GridHelp(argparse.Action):
+    """``capo grid --help``: the usage, then the override fields (read only when asked for)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        parser.epilog = grid_fields_help()
+        parser.print_help()
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -305,7 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, split=False)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("grid", help="run a planner x objective x seed grid and print the tables")
+    p = sub.add_parser("grid", help="run a planner x objective x seed grid and print the tables", add_help=False,
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Run the grid of a preset (with field=value overrides) and print its tables.")
+    p.add_argument("-h", "--help", action=_GridHelp, help="show this help, with every override field, and exit")
     p.add_argument("--preset", default="quick", help="smoke | quick | paper | path/to/grid.toml")
     p.add_argument("--out", default="capo-results", help="results directory (SQLite store, tables, plots)")
     p.add_argument("--executor", default="local", choices=["local", "ray"])
@@ -313,7 +468,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="address of an existing Ray cluster")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many new cells")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. eval.episodes=50")
+    p.add_argument("set", nargs="*", metavar="field=value",
+                   help="override preset fields, e.g. eval.episodes=50 (every field: see below)")
     p.set_defaults(func=cmd_grid)
 
     p = sub.add_parser("table", help="print the tables of a results directory")
@@ -326,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="write PNG figures of a results directory")
     p.add_argument("dir")
     p.set_defaults(func=cmd_plot)
+    _add_study_commands(sub)
     return parser
 
 

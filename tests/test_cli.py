@@ -178,3 +178,29 @@ def test_diagnose_json_prints_the_named_keys(tmp_path, capsys):
         assert key in out
     assert out["frames"] >= 1 and out["nll"] is not None  # the CV Gaussian was fitted, so it has an NLL
     assert main(["diagnose", "--planner", "idm", "--predictor", "oracle", "--frames", "0"]) == 2
+
+
+def test_grid_help_lists_every_override_field(capsys):
+    import dataclasses
+
+    from capo.grid.config import GridConfig
+    from capo.train import TrainConfig
+
+    with pytest.raises(SystemExit) as stop:
+        main(["grid", "--help"])
+    assert stop.value.code == 0
+    text = capsys.readouterr().out
+    assert "eval.episodes=50" in text and "capo/presets/<name>.toml" in text  # an example, where fields live
+    flat = " ".join(text.split())
+    for f in dataclasses.fields(GridConfig):
+        assert f.name in flat, f.name
+    assert all(f.name in flat for f in dataclasses.fields(TrainConfig)) and "capo.train.TrainConfig" in flat
+    assert max(len(line) for line in text.splitlines()) <= 80
+
+
+@pytest.mark.parametrize("command", [["sweep", "run"], ["sweep", "report"], ["option-effect"], ["compare-stores"],
+                                     ["speed-adjusted"]])
+def test_study_commands_have_help(command, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([*command, "--help"])
+    assert stop.value.code == 0 and "usage: capo " + " ".join(command) in capsys.readouterr().out

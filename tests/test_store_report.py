@@ -556,6 +556,12 @@ def test_store_written_before_planner_ms_still_opens(tmp_path: Path) -> None:
                 "control_error) VALUES (?, 0, 'success', 10, 50.0, 5.0, 1.0, 2.0, 3.0, 0.5)", (cell_hash(cfg),))
     con.commit()
     con.close()
+    before = db.read_bytes()
+    with ResultStore(db, read_only=True) as store:  # a reader adds no column: the missing one reads NaN
+        (old,) = store.episodes()
+        assert old["speed"] == 5.0 and old["planner_fallbacks"] == 0 and math.isnan(old["planner_ms"])
+        assert store.diagnostics() == {}  # a store from before the diagnose stage has no such table
+    assert db.read_bytes() == before
     with ResultStore(db) as store:
         (old,) = store.episodes()
         assert old["speed"] == 5.0 and old["planner_fallbacks"] == 0 and math.isnan(old["planner_ms"])
@@ -564,6 +570,30 @@ def test_store_written_before_planner_ms_still_opens(tmp_path: Path) -> None:
         report = build_report(store)
     assert report.row("idm", "nll").summary["planner_ms"] != report.row("idm", "nll").summary["planner_ms"]  # NaN
     assert report.row("idm", "cf_max").summary["planner_ms"] == 1.5
+
+
+def test_a_reader_leaves_a_committed_store_byte_identical(tmp_path: Path) -> None:
+    """Reports and `capo table` open the store read-only: a committed file (rollback journal) stays as it is."""
+    from capo.cli import main
+
+    path = tmp_path / "results.sqlite"
+    with ResultStore(path) as store:
+        for obj in ("nll", "cf_max"):
+            store.finish(_cfg(objective=obj), [_episode(e, "collision" if e < 2 else "success") for e in range(6)],
+                         train_log=[{"epoch": 1, "loss": 1.0}])
+    con = sqlite3.connect(path)
+    con.execute("PRAGMA journal_mode=DELETE")  # as git holds a store: no WAL flag in its header
+    con.close()
+    before = path.read_bytes()
+    with ResultStore(path, read_only=True) as store:
+        report = build_report(store)
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            store.mark_failed(_cfg(objective="cf_mean"), "a reader cannot write")
+    assert report.row("idm", "cf_max") is not None and report.protocol is not None
+    assert main(["table", str(tmp_path), "--format", "json"]) == 0 and main(["plot", str(tmp_path)]) == 0
+    assert path.read_bytes() == before
+    with pytest.raises(FileNotFoundError, match="no result store"):
+        ResultStore(tmp_path / "missing.sqlite", read_only=True)
 
 
 def test_planner_time_is_shown_not_ranked() -> None:

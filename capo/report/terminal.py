@@ -145,3 +145,8 @@ def to_terminal(report: Report, full_tables: str | None = None) -> Any:
     except ImportError:  # rich is a dependency, but a report must still print without it
         return to_markdown(report)
     return _TerminalReport(report, full_tables)
+
+
+def fitted(table: Table) -> Any:
+    """One table as a rich renderable: whole where it fits the console, else its compact columns."""
+    return _Fitted(table)

@@ -1,19 +1,16 @@
-"""scripts/compare_stores.py: two stores' common cells are identical, or it says what differs."""
+"""``capo compare-stores`` (capo.report.compare_stores): two stores' common cells are identical, or it says
+what differs."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from capo.cli import main
+from capo.report.compare_stores import compare_stores
 from capo.store import ResultStore
-
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("capo_compare_stores", ROOT / "scripts" / "compare_stores.py")
-compare = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(compare)  # type: ignore[union-attr]
 
 
 def _cfg(objective: str, seed: int = 0) -> dict[str, Any]:
@@ -40,14 +37,15 @@ def _store(path: Path, cells: dict[str, list[dict[str, Any]]], weights: bytes = 
 def test_identical_cells_pass_and_timing_is_ignored(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     a = _store(tmp_path / "a", {"nll": [_row(0), _row(1)], "cf_max": [_row(0)]})
     b = _store(tmp_path / "b", {"nll": [_row(0, planner_ms=9.0), _row(1)]})  # NaN ADE equals NaN
-    assert compare.main([str(a), str(b)]) == 0
+    assert main(["compare-stores", str(a), str(b)]) == 0
     assert "1 common done cells: 1 identical, 0 differ (1 cells done in one store only)" in capsys.readouterr().out
+    assert compare_stores(a.parent, b.parent).status == 0  # a store's directory names it too
 
 
 def test_a_changed_row_or_checkpoint_is_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     a = _store(tmp_path / "a", {"nll": [_row(0), _row(1)]})
     b = _store(tmp_path / "b", {"nll": [_row(0), _row(1, speed=11.5, outcome="collision")]}, weights=b"v")
-    assert compare.main([str(a), str(b)]) == 1
+    assert main(["compare-stores", str(a), str(b)]) == 1
     out = capsys.readouterr().out
     assert "idm/nll/s0:" in out and "outcome in 1 episodes" in out
     assert "speed in 1 episodes, largest difference 0.5" in out and "files differ: model.safetensors" in out
@@ -56,9 +54,11 @@ def test_a_changed_row_or_checkpoint_is_reported(tmp_path: Path, capsys: pytest.
 def test_no_common_cell_and_missing_store(tmp_path: Path) -> None:
     a = _store(tmp_path / "a", {"nll": [_row(0)]})
     b = _store(tmp_path / "b", {"cf_max": [_row(0)]})
-    assert compare.main([str(a), str(b)]) == 2
-    with pytest.raises(SystemExit, match="no result store"):
-        compare.main([str(a), str(tmp_path / "missing.sqlite")])
+    assert compare_stores(a, b).lines() == ["no done cell in common (1 and 1 done cells)"]
+    assert main(["compare-stores", str(a), str(b)]) == 2
+    with pytest.raises(FileNotFoundError, match="no result store"):
+        compare_stores(a, tmp_path / "missing.sqlite")
+    assert main(["compare-stores", str(a), str(tmp_path / "missing.sqlite")]) == 2
 
 
 def _safetensors(metadata_order: list[str]) -> bytes:
@@ -79,5 +79,5 @@ def test_checkpoints_equal_up_to_header_order_are_the_same(tmp_path: Path, capsy
     a = _store(tmp_path / "a", {"nll": [_row(0)]}, weights=_safetensors(["format_version", "predictor"]))
     b = _store(tmp_path / "b", {"nll": [_row(0)]}, weights=_safetensors(["predictor", "format_version"]))
     assert (tmp_path / "a" / "model.safetensors").read_bytes() != (tmp_path / "b" / "model.safetensors").read_bytes()
-    assert compare.main([str(a), str(b)]) == 0
+    assert main(["compare-stores", str(a), str(b)]) == 0
     assert "1 identical, 0 differ" in capsys.readouterr().out

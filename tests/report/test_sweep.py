@@ -1,7 +1,7 @@
-"""The training-set size sweep (scripts/sweep.py, issue 11) on two tiny smoke stores.
+"""The training-set size sweep (``capo sweep``, capo.report.sweep) on two tiny smoke stores.
 
 One store holds the full-size cells (``max_frames = 0``, the paper store's role), the other
-the sweep's ``max_frames = 16`` cells, built from the command ``sweep.py run`` prints,
+the sweep's ``max_frames = 16`` cells, built from the command ``capo sweep run`` prints,
 with the datasets linked from the first. Checks that the shared NLL pretraining of a size
 trains on that size's frames and is cached per size, and that the report's differences,
 intervals and p-values are those of :mod:`capo.stats` computed directly.
@@ -9,42 +9,30 @@ intervals and p-values are those of :mod:`capo.stats` computed directly.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
 import capo.train
+from capo.cli import main
 from capo.data import FrameDataset
 from capo.grid import cell_configs, load_grid_config, run_grid
 from capo.grid.cells import dataset_path, pretrain_path
-from capo.report import paired_quantities
+from capo.report import paired_columns
+from capo.report.sweep import dataset_frames
+from capo.report.sweep_run import base_overrides, grid_command, reuse_datasets
 from capo.stats import pair_arms, paired_test
 from capo.store import ResultStore
 
-ROOT = Path(__file__).resolve().parents[1]
 SMALL = 16  # [frames] the sweep's size; the smoke datasets hold 33 and 45 frames
-
-
-def _load_sweep():
-    spec = importlib.util.spec_from_file_location("capo_sweep_script", ROOT / "scripts" / "sweep.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-sweep = _load_sweep()
 EXTRA = ["seeds=[0,1]", "train.init=pretrained", "train.pretrain_steps=2", "eval.episodes=2"]
 # The full store has seed 0 only (a one-seed pairing; keeps the test short), the sweep store seeds 0 and 1.
 
 
 def _base(max_frames: int) -> list[str]:
-    diag = ["diagnose.frames=0"] if sweep._has_diagnose() else []
-    return [*sweep._base_overrides("cf_max", "nll"), *diag, *EXTRA, f"train.max_frames={max_frames}"]
+    return [*base_overrides("cf_max", "nll"), *EXTRA, f"train.max_frames={max_frames}"]
 
 
 @pytest.fixture(scope="module")
@@ -68,19 +56,19 @@ def stores(tmp_path_factory):
     mp.setattr(FrameDataset, "split", spy_split)
     try:
         cfg_full = load_grid_config("smoke", [*_base(0), 'planners=["idm"]', "seeds=[0]"])
-        run_grid(cfg_full, full, workers=1, progress=False)
+        run_grid(cfg_full, full, workers=0, progress=False)  # in this process: the spies see the training calls
         full_calls = list(calls)
         calls.clear()
-        # What `sweep.py run` does: link the full store's datasets, then run the printed grid command.
+        # What `capo sweep run` does: link the full store's datasets, then run the printed grid command.
         cfg_small = load_grid_config("smoke", _base(SMALL)[:-1] + ['planners=["idm"]'])
-        linked = sweep.reuse_datasets(cfg_small, small, full)  # seed 0 linked; seed 1 collected by the grid
-        command = sweep.grid_command("smoke", small, 1, "idm", SMALL, _base(SMALL)[:-1])
+        linked = reuse_datasets(cfg_small, small, full)  # seed 0 linked; seed 1 collected by the grid
+        command = grid_command("smoke", small, 1, "idm", SMALL, _base(SMALL)[:-1])
         overrides = command[command.index("--workers") + 2:]
         cfg_run = load_grid_config("smoke", overrides)
         assert cfg_run.train.max_frames == SMALL
-        run_grid(cfg_run, small, workers=1, progress=False)
+        run_grid(cfg_run, small, workers=0, progress=False)
         small_calls = list(calls)
-        frames = {seed: sweep._dataset_frames(dataset_path(c, small)) for c in cell_configs(cfg_run)
+        frames = {seed: dataset_frames(dataset_path(c, small)) for c in cell_configs(cfg_run)
                   for seed in [c.seed]}
     finally:
         mp.undo()
@@ -120,21 +108,21 @@ def test_pretraining_uses_the_sizes_frames_and_is_cached_per_size(stores):
 
 
 def _direct(store: Path, max_frames: int, q) -> object:
-    """capo.stats on the store's cf_max and nll cells of one size, computed without the sweep script."""
+    """capo.stats on the store's cf_max and nll cells of one size, computed without the sweep's code."""
     with ResultStore(store / "results.sqlite") as s:
         keep = {r["cell_hash"] for r in s.runs(status="done") if r["config"]["train"]["max_frames"] == max_frames}
         arms = {}
         for obj in ("cf_max", "nll"):
-            arms[obj] = {(r["seed"], r["episode_seed"]): q.value(r) for r in s.episodes(objective=obj)
+            arms[obj] = {(r["seed"], r["episode_seed"]): q.episode_value(r) for r in s.episodes(objective=obj)
                          if r["cell_hash"] in keep}
     pairing = pair_arms(arms["cf_max"], arms["nll"])
-    return paired_test(q.name, pairing.x, pairing.y, binary=q.binary, dropped=pairing.dropped)
+    return paired_test(q.key, pairing.x, pairing.y, binary=q.binary, dropped=pairing.dropped)
 
 
 def test_report_matches_capo_stats_and_lists_what_is_missing(stores, tmp_path):
     out = tmp_path / "report"
-    assert sweep.main(["report", str(stores["small"]), str(stores["full"]), "--out", str(out),
-                       "--planners", "idm", "stopper"]) == 0
+    assert main(["sweep", "report", str(stores["small"]), str(stores["full"]), "--out", str(out),
+                 "--planners", "idm", "stopper"]) == 0
     for name in ("sweep.md", "sweep.csv", "sweep.json", "sweep.png"):
         assert (out / name).stat().st_size > 0
     data = json.loads((out / "sweep.json").read_text())
@@ -149,15 +137,15 @@ def test_report_matches_capo_stats_and_lists_what_is_missing(stores, tmp_path):
     for (size, store, max_frames, seeds) in ((str(SMALL), stores["small"], SMALL, 2), ("full", stores["full"], 0, 1)):
         row = rows[("idm", size)]
         assert row["status"] == "ok" and row["paired_seeds"] == seeds and row["paired_episodes"] == 2
-        for q in paired_quantities():
+        for q in paired_columns():
             t = _direct(store, max_frames, q)
             for key in ("diff", "ci_low", "ci_high"):
-                got = row[f"{q.name}_{key}"]
+                got = row[f"{q.key}_{key}"]
                 want = q.scale * getattr(t, key)
-                assert (got is None and not math.isfinite(want)) or got == pytest.approx(want, abs=1e-9), (q.name, key)
+                assert (got is None and not math.isfinite(want)) or got == pytest.approx(want, abs=1e-9), (q.key, key)
             if math.isfinite(t.p_value):
-                assert row[f"{q.name}_p_value"] == pytest.approx(t.p_value)
-            assert row[f"{q.name}_test"] == t.test
+                assert row[f"{q.key}_p_value"] == pytest.approx(t.p_value)
+            assert row[f"{q.key}_test"] == t.test
     md = (out / "sweep.md").read_text()
     assert "missing" in md and "stopper" in md and "| idm | full |" in md
     csv_lines = (out / "sweep.csv").read_text().splitlines()
@@ -166,26 +154,26 @@ def test_report_matches_capo_stats_and_lists_what_is_missing(stores, tmp_path):
 
 def test_report_without_the_full_store_says_so(stores, tmp_path):
     out = tmp_path / "report"
-    sweep.main(["report", str(stores["small"]), "--out", str(out), "--planners", "idm"])
+    main(["sweep", "report", str(stores["small"]), "--out", str(out), "--planners", "idm"])
     data = json.loads((out / "sweep.json").read_text())
     full = [r for r in data["rows"] if r["size"] == "full"]
     assert len(full) == 1 and full[0]["status"].startswith("missing")
     assert any("no full-size" in n for n in data["notes"])
     # A store given twice counts its cells once.
-    sweep.main(["report", str(stores["small"]), str(stores["small"] / "results.sqlite"), "--out", str(out),
-                "--planners", "idm"])
+    main(["sweep", "report", str(stores["small"]), str(stores["small"] / "results.sqlite"), "--out", str(out),
+          "--planners", "idm"])
     again = json.loads((out / "sweep.json").read_text())
     assert [r["paired_seeds"] for r in again["rows"]] == [r["paired_seeds"] for r in data["rows"]]
 
 
 def test_run_dry_run_prints_the_commands(stores, capsys):
     small = stores["small"]
-    assert sweep.main(["run", "--dry-run", "--preset", "smoke", "--out", str(small / "dry"), "--paper",
-                       str(small), "--planners", "idm", "--fractions", "0.25", "0.5", "--workers", "1",
-                       "--set", *EXTRA]) == 0
+    assert main(["sweep", "run", "--dry-run", "--preset", "smoke", "--out", str(small / "dry"), "--paper",
+                 str(small), "--planners", "idm", "--fractions", "0.25", "0.5", "--workers", "1",
+                 "--set", *EXTRA]) == 0
     text = capsys.readouterr().out
     low = min(stores["frames"].values())
     for f in (0.25, 0.5):
         assert f"train.max_frames={math.floor(f * low)}" in text
-    assert "grid --preset smoke" in text and "reuse" in text and "report" in text
+    assert "grid --preset smoke" in text and "reuse" in text and "capo sweep report" in text
     assert not (small / "dry").exists()  # a dry run links and runs nothing
