@@ -21,7 +21,8 @@ def cmd_planners(args: argparse.Namespace) -> int:
     for name in PLANNERS.names():
         try:
             planner = make_planner(name)
-            print(f"{name:<16} differentiable={planner.differentiable!s:<5}  {describe(planner)}")
+            print(f"{name:<16} differentiable={planner.differentiable!s:<5} "
+                  f"cruise_speed={planner.honours_cruise_speed!s:<5}  {describe(planner)}")
         except Exception as exc:  # noqa: BLE001 - a broken plugin is listed, not fatal
             print(f"{name:<16} (failed to load: {exc})")
     return 0
@@ -48,6 +49,29 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(format_summary(args.planner, args.predictor, summary))
+    return 0
+
+
+def cmd_frontier(args: argparse.Namespace) -> int:
+    from capo.frontier import format_frontier, measure_frontier, parse_cruise_speeds
+    from capo.predictors.build import build_predictor, default_k
+    from capo.progress import bar
+    from capo.scenarios import scenario_config
+
+    _require_positive(episodes=args.episodes, k=args.k)
+    speeds = [None] if args.cruise is None else parse_cruise_speeds(args.cruise)
+    cfg = scenario_config(args.scenario, args.split)
+    predictor = build_predictor(args.predictor, cfg, seed=args.seed)
+    k = args.k if args.k is not None else default_k(args.predictor)
+    with bar(f"frontier {args.planner}/{Path(args.predictor).name}", args.episodes * len(speeds),
+             quiet=args.json) as progress:
+        points = measure_frontier(cfg, args.planner, predictor, k, speeds, args.episodes, args.seed,
+                                  on_episode_done=progress.advancer("main"))
+    if args.json:
+        print(json.dumps([p.to_json() for p in points], indent=2))
+    else:
+        print(f"planner={args.planner} predictor={args.predictor} k={k} episodes={args.episodes} seed={args.seed}")
+        print(format_frontier(points))
     return 0
 
 
@@ -415,6 +439,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_common(p)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("frontier", help="closed-loop evaluation of one predictor at several cruise speeds")
+    p.add_argument("--planner", required=True)
+    p.add_argument("--predictor", required=True, help="registered name or a .safetensors checkpoint")
+    p.add_argument("--cruise", default=None, metavar="V1,V2,...",
+                   help="cruise speeds in m/s, each at most the road's limit (default: the limit, capo eval's rows)")
+    p.add_argument("--episodes", type=int, default=100, help="test episodes per cruise speed, the same at each")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--k", type=int, default=None, help="samples per agent (default: the predictor's default_k)")
+    p.add_argument("--json", action="store_true", help="print the points as a JSON list")
+    _add_common(p)
+    p.set_defaults(func=cmd_frontier)
 
     p = sub.add_parser("diagnose", help="control-aware open-loop scores of a predictor on held-out test frames")
     p.add_argument("--planner", required=True)
