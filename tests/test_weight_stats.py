@@ -1,4 +1,4 @@
-"""Weight statistics of the weighted objectives (issue 9): zeros, ESS, max / mean, event lift; the stopper's weights."""
+"""Weight statistics of the weighted objectives: zeros, ESS, max / mean, event lift; the stopper's weights."""
 
 from __future__ import annotations
 

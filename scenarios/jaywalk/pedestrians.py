@@ -54,8 +54,7 @@ DEFAULT_TYPES = (
 class PedestrianConfig:
     """Behaviour parameters. ``cross_rate`` is the one the test configuration raises.
 
-    Frozen by the calibration of issue 9 (results/calibration.md; unchanged there, as are
-    DEFAULT_TYPES) and pinned by tests/scenarios/test_calibration_pin.py.
+    Fixed by the calibration in results/calibration.md (as are DEFAULT_TYPES) and pinned by tests/scenarios/test_calibration_pin.py.
     """
 
     n_pedestrians: int = 40

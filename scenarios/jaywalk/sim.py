@@ -27,7 +27,7 @@ from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spaw
 class JaywalkConfig:
     """Everything that defines the scenario. ``split`` only labels the configuration.
 
-    The defaults are frozen by the calibration of issue 9 (results/calibration.md) and pinned
+    The defaults are fixed by the calibration in results/calibration.md and pinned
     by tests/scenarios/test_calibration_pin.py: changing one means re-running the calibration.
     """
 

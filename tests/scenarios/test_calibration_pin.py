@@ -1,4 +1,4 @@
-"""Pins the calibrated scenario and planner defaults (issue 9, part 1).
+"""Pins the calibrated scenario and planner defaults.
 
 These values are the ones results/calibration.md was measured with (500 paired test
 episodes on evaluation seeds 0 and 1, oracle K = 5 against constant velocity, for

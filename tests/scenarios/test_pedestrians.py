@@ -110,7 +110,7 @@ def test_state_select_and_repeat():
 
 
 def test_crosser_blocked_in_front_of_the_bumper_walks_round_it():
-    """Regression: a crosser stopped just ahead of a standing ego used to wait for it forever (deadlock)."""
+    """A crosser stopped just ahead of a standing ego walks round it instead of waiting forever (deadlock)."""
     sim = JaywalkSim(CFG, [3])
     sim.x[:] = 80.0
     sim.v[:] = 0.0
