@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Callable, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -15,6 +16,9 @@ from capo.scenarios import default_config
 from scenarios.base import RoadLayout, ScenarioConfig
 
 LOG_2PI = math.log(2.0 * math.pi)
+N_ROAD_FEATURES = 10
+CURB_SCALE = 0.5  # [m] length scale of the curb-proximity feature
+DOOR_SCALE = 1.0  # [m] length scale of the landmark-proximity feature
 
 
 def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layout: RoadLayout,
@@ -39,11 +43,8 @@ def road_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layou
         ``exp(-|dx| / DOOR_SCALE)`` (jaywalk's pedestrians pause within 1 m of a door). Both
         landmark features are 0 on a road without landmarks.
     """
-    full = torch.cat([prev[..., None, :], rel], dim=-2)
-    vel = full.diff(dim=-2) / dt  # [..., L, 2] m/s
-    return _features(rel, vel, rel[..., 0] + origin[..., None, 0],
-                     rel[..., 1] + (origin[..., None, 1] - layout.y_curb_right), layout, position_scale,
-                     velocity_scale)
+    return path_features(rel, prev, origin, dt, layout.y_curb_right, layout.width, layout.landmark_x,
+                         layout.landmark_spacing, position_scale, velocity_scale)
 
 
 def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layout: RoadLayout,
@@ -54,29 +55,52 @@ def step_features(rel: Tensor, prev: Tensor, origin: Tensor, *, dt: float, layou
     floating-point operations on the same values) without the length-1 axis, the concatenation
     and the difference along it: the sampling loop calls it once per step.
     """
-    return _features(rel, (rel - prev) / dt, rel[..., 0] + origin[..., 0],
-                     rel[..., 1] + (origin[..., 1] - layout.y_curb_right), layout, position_scale, velocity_scale)
+    return one_step_features(rel, prev, origin, dt, layout.y_curb_right, layout.width, layout.landmark_x,
+                             layout.landmark_spacing, position_scale, velocity_scale)
 
 
-def _features(rel: Tensor, vel: Tensor, x: Tensor, y: Tensor, layout: RoadLayout, position_scale: float,
-              velocity_scale: float) -> Tensor:
+# The functions below take the layout as numbers (not a RoadLayout) so that TorchScript compiles
+# them as they are: the closed-loop sampler runs a scripted copy of decode_steps, the same code.
+
+def path_features(rel: Tensor, prev: Tensor, origin: Tensor, dt: float, y_curb_right: float, width: float,
+                  landmark_x: float, landmark_spacing: Optional[float], position_scale: float,
+                  velocity_scale: float) -> Tensor:
+    """:func:`road_features` with the layout as numbers: ``width`` [m] curb to curb, the others as in RoadLayout."""
+    full = torch.cat([prev[..., None, :], rel], dim=-2)
+    vel = full.diff(dim=-2) / dt  # [..., L, 2] m/s
+    return _features(rel, vel, rel[..., 0] + origin[..., None, 0], rel[..., 1] + (origin[..., None, 1] - y_curb_right),
+                     width, landmark_x, landmark_spacing, position_scale, velocity_scale)
+
+
+def one_step_features(rel: Tensor, prev: Tensor, origin: Tensor, dt: float, y_curb_right: float, width: float,
+                      landmark_x: float, landmark_spacing: Optional[float], position_scale: float,
+                      velocity_scale: float) -> Tensor:
+    """:func:`step_features` with the layout as numbers (see :func:`path_features`)."""
+    x, y = rel[..., 0] + origin[..., 0], rel[..., 1] + (origin[..., 1] - y_curb_right)
+    return _features(rel, (rel - prev) / dt, x, y, width, landmark_x, landmark_spacing, position_scale, velocity_scale)
+
+
+def _features(rel: Tensor, vel: Tensor, x: Tensor, y: Tensor, width: float, landmark_x: float,
+              landmark_spacing: Optional[float], position_scale: float, velocity_scale: float,
+              curb_scale: float = CURB_SCALE, door_scale: float = DOOR_SCALE) -> Tensor:
     """rel, vel [..., 2] (m, m/s), absolute x [...] and y above the right curb [...] (m) -> [..., N_ROAD_FEATURES].
 
     ``y`` is measured from the right curb (the shift applies to the agent's origin, which carries
-    no gradient, so the graph through ``rel`` is the same for every layout).
+    no gradient, so the graph through ``rel`` is the same for every layout); ``width`` [m] is the
+    left curb's height above the right one.
     """
-    width = layout.width  # [m] y of the left curb above the right one
     curb = torch.minimum(y.abs(), (y - width).abs())  # [m] to the nearest curb
     depth = torch.minimum(y, width - y)  # [m] into the road (negative off it)
-    if layout.landmark_spacing is None:
-        offset = proximity = torch.zeros_like(x)
+    if landmark_spacing is None:
+        offset = torch.zeros_like(x)
+        proximity = offset
     else:
-        half = 0.5 * layout.landmark_spacing
-        landmark = torch.remainder(x - layout.landmark_x + half, layout.landmark_spacing) - half
-        offset, proximity = landmark / half, torch.exp(-landmark.abs() / DOOR_SCALE)
+        half = 0.5 * landmark_spacing
+        landmark = torch.remainder(x - landmark_x + half, landmark_spacing) - half
+        offset, proximity = landmark / half, torch.exp(-landmark.abs() / door_scale)
     return torch.cat([rel / position_scale, vel / velocity_scale, (y / position_scale)[..., None],
-                      ((y - width) / position_scale)[..., None], torch.exp(-curb / CURB_SCALE)[..., None],
-                      torch.tanh(depth / CURB_SCALE)[..., None], offset[..., None], proximity[..., None]], dim=-1)
+                      ((y - width) / position_scale)[..., None], torch.exp(-curb / curb_scale)[..., None],
+                      torch.tanh(depth / curb_scale)[..., None], offset[..., None], proximity[..., None]], dim=-1)
 
 
 def road_layout(scenario: ScenarioConfig) -> RoadLayout:
@@ -90,9 +114,6 @@ def road_layout(scenario: ScenarioConfig) -> RoadLayout:
     return layout
 
 
-N_ROAD_FEATURES = 10
-CURB_SCALE = 0.5  # [m] length scale of the curb-proximity feature
-DOOR_SCALE = 1.0  # [m] length scale of the landmark-proximity feature
 
 
 def expm2(s: Tensor) -> Tensor:
@@ -117,6 +138,52 @@ def expm2(s: Tensor) -> Tensor:
     ec, es = e * cosine, e * sine
     return torch.stack([torch.stack([ec + es * half, es * b], dim=-1),
                         torch.stack([es * c, ec - es * half], dim=-1)], dim=-2)
+
+
+def flow_head(raw: Tensor, s0: Tensor, mean_scale: float, log_scale_gain: float) -> Tuple[Tensor, Tensor]:
+    """Head output [..., 6] -> (m [..., 2] m, s [..., 2, 2]) in the units of :class:`R2P2Config`."""
+    return mean_scale * raw[..., :2], s0 + log_scale_gain * raw[..., 2:].unflatten(-1, (2, 2))
+
+
+def decode_steps(h: Tensor, prev2: Tensor, prev1: Tensor, origin: Tensor, z: Tensor, w_ih: Tensor, w_hh: Tensor,
+                 b_ih: Tensor, b_hh: Tensor, head_w: Tensor, head_b: Tensor, s0: Tensor, dt: float,
+                 y_curb_right: float, width: float, landmark_x: float, landmark_spacing: Optional[float],
+                 position_scale: float, velocity_scale: float, mean_scale: float, log_scale_gain: float,
+                 step_wise: bool, with_trace: bool) -> Tuple[Tensor, Tensor]:
+    """R2P2's autoregressive decoder over ``T = z.shape[1]`` steps, for R rows (agents x samples).
+
+    Arguments: ``h`` [R, H] the decoder's initial state; ``prev2``, ``prev1`` [R, 2] S_{-1}, S_0
+    relative to ``origin`` [R, 2] (m); ``z`` [R, T, 2] base noise; the decoder GRU's and the head's
+    weights; ``s0`` [2, 2] the log-scale offset; the road layout as numbers (:func:`path_features`);
+    ``step_wise``: :func:`one_step_features` (else :func:`path_features` of a length-1 path, same values).
+
+    Returns (rel [R, T, 2] S_1..S_T relative to ``origin``, trace [R] sum over steps of tr s_t, zeros
+    unless ``with_trace``).
+    """
+    steps: List[Tensor] = []
+    trace = torch.zeros(h.shape[0], dtype=h.dtype)
+    for t in range(z.shape[1]):
+        if step_wise:
+            feats = one_step_features(prev1, prev2, origin, dt, y_curb_right, width, landmark_x, landmark_spacing,
+                                      position_scale, velocity_scale)
+        else:
+            feats = path_features(prev1[:, None], prev2, origin, dt, y_curb_right, width, landmark_x,
+                                  landmark_spacing, position_scale, velocity_scale)[:, 0]
+        h = torch.gru_cell(feats, h, w_ih, w_hh, b_ih, b_hh)
+        raw = torch.nn.functional.linear(h, head_w, head_b)
+        m, s = flow_head(raw, s0, mean_scale, log_scale_gain)
+        nxt = 2 * prev1 - prev2 + m + (expm2(s) @ z[:, t, :, None])[..., 0]
+        if with_trace:
+            trace = trace + s.diagonal(dim1=-2, dim2=-1).sum(-1)
+        steps.append(nxt)
+        prev2, prev1 = prev1, nxt
+    return torch.stack(steps, dim=1), trace
+
+
+@functools.cache
+def _scripted_decode_steps() -> Callable[..., Tuple[Tensor, Tensor]]:
+    """TorchScript copy of :func:`decode_steps`, compiled once per process."""
+    return torch.jit.script(decode_steps)
 
 
 def agent_frames(batch: SceneBatch) -> tuple[Tensor, Tensor]:
@@ -194,6 +261,7 @@ class R2P2Predictor(Predictor):
     name = "r2p2"
     has_likelihood = True
     trainable = True
+    scripted = True  # without autograd, sample through the TorchScript decoder (same numbers, less overhead)
 
     def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, **options: Any) -> None:
         scenario = scenario if scenario is not None else default_config()
@@ -254,8 +322,7 @@ class R2P2Predictor(Predictor):
     def _head(self, out: Tensor) -> tuple[Tensor, Tensor]:
         """[..., H] -> (m [..., 2] m, s [..., 2, 2])."""
         c = self.config
-        raw = self.head(out)
-        return c.mean_scale * raw[..., :2], self._s0 + c.log_scale_gain * raw[..., 2:].unflatten(-1, (2, 2))
+        return flow_head(self.head(out), self._s0, c.mean_scale, c.log_scale_gain)
 
     @staticmethod
     def _scatter(values: Tensor, index: Tensor, b: int, n: int, fill: Tensor | None = None) -> Tensor:
@@ -341,30 +408,21 @@ class R2P2Predictor(Predictor):
             z = torch.randn(h.shape[0], self.horizon, 2, dtype=dtype)
         else:  # closed loop: common random numbers keyed by (episode, step, agent slot)
             z = standard_normal(batch, k, self.horizon, dtype).flatten(0, 1)[index].flatten(0, 1)
-        gru = self.decoder  # stepped with its own weights, one cell call per step
-        weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
-        c = self.config
+        gru, c, layout = self.decoder, self.config, self.layout  # the decoder GRU stepped with its own weights
         # Without autograd the one-step features skip road_features' concatenation and difference
         # (same values, bit for bit). Under autograd the graph of road_features is kept: the other
         # graph sums the gradient into S_{t-2} in another order, which changes training by rounding.
         if step_wise is None:
             step_wise = not torch.is_grad_enabled()
-        steps, trace = [], torch.zeros(h.shape[0], dtype=dtype)
-        for t in range(self.horizon):
-            if step_wise:
-                feats = step_features(prev1, prev2, origin_k, dt=self.dt, layout=self.layout,
-                                      position_scale=c.position_scale, velocity_scale=c.velocity_scale)
-            else:
-                feats = self._features(prev1[:, None], prev2, origin_k)[:, 0]
-            h = torch.gru_cell(feats, h, *weights)
-            m, s = self._head(h)
-            nxt = 2 * prev1 - prev2 + m + (expm2(s) @ z[:, t, :, None])[..., 0]
-            if with_log_prob:
-                trace = trace + s.diagonal(dim1=-2, dim2=-1).sum(-1)
-            steps.append(nxt)
-            prev2, prev1 = prev1, nxt
+        # The scripted copy runs the same aten kernels on the same tensors (no fusion), at a fraction
+        # of the interpreter's per-op cost; autograd keeps the eager function.
+        decode = _scripted_decode_steps() if self.scripted and not torch.is_grad_enabled() else decode_steps
+        rel, trace = decode(h, prev2, prev1, origin_k, z, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0,
+                            gru.bias_hh_l0, self.head.weight, self.head.bias, self._s0, self.dt, layout.y_curb_right,
+                            layout.width, layout.landmark_x, layout.landmark_spacing, c.position_scale,
+                            c.velocity_scale, c.mean_scale, c.log_scale_gain, step_wise, with_log_prob)
         v = index.shape[0]
-        rel = torch.stack(steps, dim=1).unflatten(0, (v, k))  # [V, K, T, 2]
+        rel = rel.unflatten(0, (v, k))  # [V, K, T, 2]
         now = batch.agents_past[:, :, -1].to(dtype).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
         fill = now[:, :, None, None].expand(b, n, k, self.horizon, 2).contiguous()
         samples = self._scatter(rel + origin[:, None, None], index, b, n, fill=fill)
