@@ -94,7 +94,7 @@ def test_a_registered_metric_reaches_every_reader(extra_metrics: tuple[Metric, M
     assert "Min speed (m/s)" in text and "Stopped" in text
 
     # plots: the mean metric gets a panel in metrics.png (one more panel, a taller figure)
-    from capo.plots import write_plots
+    from capo.report.plots import write_plots
 
     tall = write_plots(report, tmp_path / "with")
     METRICS.unregister("min_speed")
