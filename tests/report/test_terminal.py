@@ -22,8 +22,9 @@ def _rows() -> list[dict[str, Any]]:
             for e in range(30):
                 rows.append({"cell_hash": f"{obj}-{seed}", "scenario": "jaywalk", "planner": "idm", "objective": obj,
                              "seed": seed, "episode_seed": e, "outcome": "collision" if (e + i) % 7 == 0 else "success",
-                             "steps": 100, "distance": 200.0, "speed": 10.0 + i + (e * (i + 3)) % 11 / 10, "jerk": 12.345 + i,
-                             "ade": 1254791.31 if obj == "control_error" else 0.8 + i / 10, "fde": 2.0,
+                             "steps": 100, "distance": 200.0, "speed": 10.0 + i + (e * (i + 3)) % 11 / 10,
+                             "jerk": 12.345 + i, "ade": 1254791.31 if obj == "control_error" else 0.8 + i / 10,
+                             "fde": 2.0,
                              "control_error": 1.2, "planner_fallbacks": 0, "prediction_fallbacks": 0,
                              "planner_ms": 0.03})
     return rows
