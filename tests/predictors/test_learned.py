@@ -230,7 +230,11 @@ def test_padding_slots_change_no_number(name: str, batch: SceneBatch) -> None:
         assert torch.equal(model.sample(keyed, 3)[m], model.sample(padded, 3)[:, :N][m])
         if isinstance(model, AttentionPredictor):
             a, b = model(keyed), model(padded)
-            assert torch.equal(a.alpha, b.alpha[:, :N]) and torch.equal(a.alpha_ego, b.alpha_ego)
+            # The attention softmax reduces over the padded length: on some CPUs its vectorised sum
+            # runs in another order there (ulp-level differences, ~3e-8 seen on AMD EPYC), so the
+            # weights are compared to float32 round-off; the model's outputs above stay exact.
+            torch.testing.assert_close(a.alpha, b.alpha[:, :N], rtol=0, atol=1e-6)
+            torch.testing.assert_close(a.alpha_ego, b.alpha_ego, rtol=0, atol=1e-6)
             assert torch.equal(model.ego_log_prob(keyed), model.ego_log_prob(padded))
 
 
