@@ -16,6 +16,10 @@ from capo.grid import load_grid_config, report_grid, run_grid
 from capo.report import to_json
 
 FIXTURE = Path(__file__).parent / "fixtures" / "smoke_table.json"
+# Episode rows agree across CPUs to float32 round-off only (vectorised reductions differ by
+# SIMD width); a bootstrap bound, a quantile of resampled means, moved by 5.6e-6 relative between
+# two x86 machines on identical code. 1e-4 still catches any change of a result.
+REL_TOL = 1e-4
 # Fields that measure wall time, not results.
 TIMING_SUFFIXES = ("_ms", "_ms_se", "wall_s")
 
@@ -38,7 +42,7 @@ def _assert_close(a: Any, b: Any, where: str = "table") -> None:
         for i, (x, y) in enumerate(zip(a, b)):
             _assert_close(x, y, f"{where}[{i}]")
     elif isinstance(a, float) or isinstance(b, float):
-        assert a is not None and b is not None and math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9), \
+        assert a is not None and b is not None and math.isclose(a, b, rel_tol=REL_TOL, abs_tol=1e-9), \
             f"{where}: {a} != {b}"
     else:
         assert a == b, f"{where}: {a!r} != {b!r}"
