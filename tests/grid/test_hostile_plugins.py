@@ -33,7 +33,7 @@ def _runs(out: Path) -> dict[str, dict]:
 def test_hung_and_dying_plugins_fail_their_cells_only(hostile_env, tmp_path, executor):
     if executor == "ray":
         pytest.importorskip("ray")
-    first = _grid(hostile_env, tmp_path, executor, *GRID, "cell_timeout_s=20")
+    first = _grid(hostile_env, tmp_path, executor, *GRID, "cell_timeout_s=12")
     assert first.returncode == 1, first.stdout + first.stderr
     assert "3 cells: 0 already done, 3 run, 2 failed" in first.stdout
     runs = _runs(tmp_path)
@@ -42,7 +42,7 @@ def test_hung_and_dying_plugins_fail_their_cells_only(hostile_env, tmp_path, exe
     assert sleeper["status"] == killer["status"] == "failed"
     assert sleeper["error"].splitlines()[-1] == (
         "the eval stage of planner 'hostile_sleeper', predictor 'constant_velocity', scenario 'jaywalk' ran past "
-        "the grid's time limit of 20 s (cell_timeout_s); its worker process was killed")
+        "the grid's time limit of 12 s (cell_timeout_s); its worker process was killed")
     last = killer["error"].splitlines()[-1]
     assert last.startswith("the eval stage of planner 'hostile_killer', predictor 'constant_velocity', "
                            "scenario 'jaywalk' lost its"), last
