@@ -39,7 +39,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _require_positive(episodes=args.episodes, k=args.k)
     cfg = scenario_config(args.scenario, args.split)
     planner = make_planner(args.planner)
-    predictor = build_predictor(args.predictor, cfg, seed=args.seed)
+    predictor = build_predictor(args.predictor, cfg, seed=args.seed, allow_other_scenario=args.allow_other_scenario)
     k = args.k if args.k is not None else default_k(args.predictor)
     seeds = episode_seeds(args.seed, args.episodes)
     with bar(f"eval {args.planner}/{Path(args.predictor).name}", args.episodes, quiet=args.json) as progress:
@@ -162,39 +162,17 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-# Columns of `capo train`'s per-epoch lines: (log key, header, format).
-TRAIN_COLUMNS = (("epoch", "epoch", "{:>5d}"), ("loss", "loss", "{:>10.4g}"), ("nll", "nll", "{:>9.4g}"),
-                 ("heldout_loss", "heldout", "{:>9.4g}"), ("heldout_nll", "heldout_nll", "{:>11.4g}"),
-                 ("w_mean", "w_mean", "{:>8.3g}"), ("w_zero_frac", "w_zero", "{:>7.2f}"),
-                 ("w_ess", "w_ess", "{:>6.2f}"), ("event_lift", "event_lift", "{:>10.3g}"),
-                 ("degenerate", "degen", "{:>5d}"),
-                 ("steps", "steps", "{:>6d}"), ("skipped_steps", "skipped", "{:>7d}"),
-                 ("planner_calls", "planner_calls", "{:>13d}"), ("wall_time", "wall_s", "{:>7.1f}"))
-
-
-def format_epoch(row: dict[str, Any], header: bool = False) -> str:
-    """One per-epoch log row as fixed-width columns (a blank where the objective has no such term)."""
-    cells = []
-    for key, title, fmt in TRAIN_COLUMNS:
-        width = len(fmt.format(0 if "d" in fmt else 0.0))
-        if header:
-            cells.append(title.rjust(max(width, len(title))))
-        else:
-            value = row.get(key)
-            text = "" if value is None else fmt.format(int(value) if "d" in fmt else float(value))
-            cells.append(text.rjust(max(width, len(title))))
-    return " ".join(cells)
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     from capo.grid import collect_task, train_cell
+    from capo.train import format_epoch
 
     cell = _single_cell(args)
     out = Path(args.out)
     collect_task(cell, str(out))
     print(f"train {cell.label} ({cell.train.epochs} epochs, batch {cell.train.batch_size}, k={cell.train.k})")
-    print(format_epoch({}, header=True))
-    trained = train_cell(cell, out, on_epoch=lambda row: print(format_epoch(row), flush=True))
+    print(format_epoch(None))
+    trained = train_cell(cell, out, on_epoch=lambda record: print(format_epoch(record), flush=True),
+                         tensorboard=None if args.tensorboard is None else Path(args.tensorboard))
     for entry in trained.log:
         if "note" in entry:
             print(f"note: {entry['note']}")
@@ -437,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=None,
                    help="samples per agent (default: the predictor class's declared default_k; 1 for a checkpoint)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--allow-other-scenario", action="store_true",
+                   help="run a checkpoint trained on another scenario against this one")
     _add_common(p)
     p.set_defaults(func=cmd_eval)
 
@@ -490,6 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="quick", help="preset whose collect/train options are used")
     p.add_argument("--out", default="capo-results")
     p.add_argument("set", nargs="*", metavar="field=value", help="override preset fields, e.g. train.epochs=5")
+    p.add_argument("--tensorboard", default=None, metavar="DIR",
+                   help="also write the epoch records as TensorBoard scalars under DIR/<planner>/<objective>/s<seed>")
     _add_common(p, split=False)
     p.set_defaults(func=cmd_train)
 
@@ -500,7 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="quick", help="smoke | quick | paper | path/to/grid.toml")
     p.add_argument("--out", default="capo-results", help="results directory (SQLite store, tables, plots)")
     p.add_argument("--executor", default="local", choices=["local", "ray"])
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes; 0 runs every task in this process (for a debugger: no time limit, "
+                        "and a plugin that ends its process ends the grid)")
     p.add_argument("--address", default=None, help="address of an existing Ray cluster")
     p.add_argument("--max-cells", type=int, default=None, help="stop after this many new cells")
     p.add_argument("--quiet", action="store_true")
