@@ -109,7 +109,7 @@ def test_grid_table_plot(tmp_path, capsys):
     assert "eval.episodes" in capsys.readouterr().err
 
 
-def test_third_party_planner_entry_point(tmp_path):
+def test_third_party_planner_entry_point(tmp_path, install_plugin):
     """A tiny package declares a planner in its own pyproject; `capo eval` finds and runs it."""
     pkg = tmp_path / "capo_brake_plugin"
     (pkg / "capo_brake_plugin").mkdir(parents=True)
@@ -137,23 +137,19 @@ def test_third_party_planner_entry_point(tmp_path):
             def spec(self):  # optional capability: how a worker rebuilds it
                 return {"name": "gentle_brake", "config": {}}
     '''))
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(pkg)]
-    subprocess.run(pip, check=True)
-    try:
-        res = subprocess.run([sys.executable, "-m", "capo.cli", "eval", "--planner", "gentle_brake", "--predictor",
-                              "constant_velocity", "--episodes", "1", "--json"], capture_output=True, text=True)
-        assert res.returncode == 0, res.stderr
-        assert json.loads(res.stdout)["speed"] < 20.0
-        listed = subprocess.run([sys.executable, "-m", "capo.cli", "planners"], capture_output=True, text=True)
-        assert "gentle_brake" in listed.stdout
-        grid = subprocess.run([sys.executable, "-m", "capo.cli", "grid", "--preset", "smoke", "--out",
-                               str(tmp_path / "grid"), "--workers", "1", "--quiet", 'planners=["gentle_brake"]',
-                               "eval.episodes=2"], capture_output=True, text=True)
-        assert grid.returncode == 0, grid.stdout + grid.stderr
-        table = json.loads((tmp_path / "grid" / "table.json").read_text())
-        assert set(table["tables"]["gentle_brake"]) == {"nll", "cf_max", "constant_velocity"}
-    finally:
-        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-q", "-y", "capo-brake-plugin"], check=False)
+    install_plugin(pkg)  # uninstalled at the end of this module
+    res = subprocess.run([sys.executable, "-m", "capo.cli", "eval", "--planner", "gentle_brake", "--predictor",
+                          "constant_velocity", "--episodes", "1", "--json"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["speed"] < 20.0
+    listed = subprocess.run([sys.executable, "-m", "capo.cli", "planners"], capture_output=True, text=True)
+    assert "gentle_brake" in listed.stdout
+    grid = subprocess.run([sys.executable, "-m", "capo.cli", "grid", "--preset", "smoke", "--out",
+                           str(tmp_path / "grid"), "--workers", "1", "--quiet", 'planners=["gentle_brake"]',
+                           "eval.episodes=2"], capture_output=True, text=True)
+    assert grid.returncode == 0, grid.stdout + grid.stderr
+    table = json.loads((tmp_path / "grid" / "table.json").read_text())
+    assert set(table["tables"]["gentle_brake"]) == {"nll", "cf_max", "constant_velocity"}
 
 
 def test_register_planner_in_process():

@@ -6,46 +6,13 @@ import math
 
 import pytest
 import torch
+from scenes import PLANNER_NAMES, ROAD, make_batch
 
 import capo.counterfactual as cf
 from capo.batch import SceneBatch
 from capo.counterfactual import counterfactual_controls, counterfactual_weights
-from capo.registry import PLANNERS, make_planner
-from planners.base import PlannerInput, RoadSpec
-
-ROAD = RoadSpec()
-PLANNER_NAMES = [p for p in ("idm", "stopper", "mpc") if p in PLANNERS.names()]
-
-
-def make_batch(b: int = 5, n: int = 4, t: int = 8, p: int = 3, seed: int = 0) -> SceneBatch:
-    """Scenes with pedestrians on the sidewalks, on the kerb and crossing the ego lane; some masked.
-
-    Agent 0 crosses the lane 14-30 m ahead (every planner reacts to it), agent 1 stands on
-    the kerb just outside the lane band, the others walk on the sidewalks.
-    """
-    g = torch.Generator().manual_seed(seed)
-    dt = ROAD.dt
-    ego = torch.stack([torch.rand(b, generator=g) * 20, 5 + torch.rand(b, generator=g) * 5,
-                       torch.randn(b, generator=g)], dim=-1)
-    x = ego[:, :1] + 5 + torch.rand(b, n, generator=g) * 40
-    sidewalk = torch.rand(b, n, generator=g) < 0.5
-    y = torch.where(sidewalk, -3.5 + 2.5 * torch.rand(b, n, generator=g), 8.0 + 2.0 * torch.rand(b, n, generator=g))
-    vel = torch.randn(b, n, 2, generator=g) * torch.tensor([1.0, 0.2])
-    x[:, 0] = ego[:, 0] + 14 + torch.rand(b, generator=g) * 16
-    y[:, 0], vel[:, 0] = -0.5, torch.tensor([0.0, 2.0])
-    if n > 1:
-        y[:, 1], vel[:, 1] = 0.0, 0.0
-    now = torch.stack([x, y], dim=-1)  # [B, N, 2]
-    past = now[:, :, None] + vel[:, :, None] * (torch.arange(-p + 1, 1) * dt)[:, None]
-    future = now[:, :, None] + vel[:, :, None] * (torch.arange(1, t + 1) * dt)[:, None]
-    mask = torch.rand(b, n, generator=g) > 0.25
-    mask[:, 0] = True
-    ego_past = torch.stack([ego[:, :1] + ego[:, 1:2] * torch.arange(-p + 1, 1) * dt,
-                            torch.full((b, p), ROAD.lane_center)], dim=-1)
-    ego_future = torch.stack([ego[:, :1] + ego[:, 1:2] * torch.arange(1, t + 1) * dt,
-                              torch.full((b, t), ROAD.lane_center)], dim=-1)
-    return SceneBatch(ego=ego, ego_past=ego_past, agents_past=past, mask=mask, road=ROAD, agents_future=future,
-                      ego_future=ego_future)
+from capo.registry import make_planner
+from planners.base import PlannerInput
 
 
 def noisy_samples(batch: SceneBatch, k: int, scale: float = 0.6, seed: int = 1) -> torch.Tensor:

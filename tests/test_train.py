@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from scenes import SCENARIO, P, T, make_batch
 
 from capo.data import FrameDataset
 from capo.grid import cell_configs, load_grid_config
@@ -16,10 +16,6 @@ from capo.objectives import build_objective
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import make_planner
 from capo.train import TRAIN_COLUMNS, EpochRecord, TrainConfig, epoch_records, format_epoch, train
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_counterfactual import make_batch  # noqa: E402
-from test_objectives import SCENARIO, P, T  # noqa: E402  (shared tiny scenario)
 
 
 def dataset(frames: int, episodes: int) -> FrameDataset:

@@ -54,7 +54,8 @@ DEFAULT_TYPES = (
 class PedestrianConfig:
     """Behaviour parameters. ``cross_rate`` is the one the test configuration raises.
 
-    Fixed by the calibration in results/calibration.md (as are DEFAULT_TYPES) and pinned by tests/scenarios/test_calibration_pin.py.
+    Fixed by the calibration in results/calibration.md (as are DEFAULT_TYPES) and pinned by
+    tests/scenarios/test_calibration_pin.py.
     """
 
     n_pedestrians: int = 40

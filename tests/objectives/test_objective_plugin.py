@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,15 +20,9 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def extra_objective(tmp_path_factory):
-    source = tmp_path_factory.mktemp("plugin") / PLUGIN.name  # build there, not in the checkout
-    shutil.copytree(PLUGIN, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(source)]
-    subprocess.run(pip, check=True, cwd=source)
-    try:
-        yield NAME
-    finally:
-        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-q", "-y", "capo-extra-objective"], check=False)
+def extra_objective(install_plugin):
+    install_plugin(PLUGIN.name)
+    return NAME
 
 
 def test_the_registry_reads_the_plugins_facts(extra_objective):

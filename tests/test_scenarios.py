@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib
 import json
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -27,11 +26,8 @@ def _capo(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def crossing_plugin(tmp_path_factory):
-    source = tmp_path_factory.mktemp("plugin") / PLUGIN.name  # build there, not in the checkout
-    shutil.copytree(PLUGIN, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", str(source)]
-    subprocess.run(pip, check=True, cwd=source)
+def crossing_plugin(install_plugin):
+    install_plugin(PLUGIN.name)
     # In this process the registry may have read the entry points before the install: register it here too.
     importlib.invalidate_caches()
     module = importlib.import_module("capo_crossing_scenario")
@@ -43,7 +39,6 @@ def crossing_plugin(tmp_path_factory):
     finally:
         if added:
             SCENARIOS.unregister("crossing_demo")
-        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-q", "-y", "capo-crossing-scenario"], check=False)
 
 
 def test_builtin_scenario_implements_the_protocol():

@@ -26,7 +26,7 @@ def test_presets_load_and_cover_the_paper_protocol():
     assert set(quick.planners) == {"idm", "stopper", "mpc"} and len(quick.objectives) == 8
     assert "oracle" in quick.baselines and len(quick.seeds) == 1
     paper = load_grid_config("paper")
-    # Power (issue 10): >= 3 training seeds x >= 300 paired test episodes, K = 10 / 1 / 5.
+    # Power: >= 3 training seeds x >= 300 paired test episodes, K = 10 / 1 / 5.
     assert paper.eval.episodes >= 300 and paper.train.k == 10 and paper.eval.k_learned == 1
     assert paper.eval.k_oracle == 5 and len(paper.seeds) >= 3
     # One budget and one rule for every arm.

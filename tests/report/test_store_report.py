@@ -35,7 +35,7 @@ from capo.report import (
 from capo.stats import cluster_bootstrap_ci, sign_flip_exact
 from capo.store import ResultStore, cell_hash
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _cfg(planner: str = "idm", objective: str = "nll", seed: int = 0, **extra: Any) -> dict[str, Any]:

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
+from scenes import ROAD, SCENARIO, P, T, make_batch
 
 from capo.batch import SceneBatch
 from capo.objectives import build_objective
@@ -22,13 +21,6 @@ from capo.objectives.base import (
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import make_planner
-from scenarios.jaywalk import JaywalkConfig
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_counterfactual import ROAD, make_batch  # noqa: E402
-
-T, P = 8, 3
-SCENARIO = replace(JaywalkConfig(), future_steps=T, past_steps=P)
 
 
 def test_weight_stats_by_hand() -> None:

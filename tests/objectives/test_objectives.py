@@ -4,30 +4,22 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 import warnings
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
+from scenes import PLANNER_NAMES, SCENARIO, P, T, approaching_batch, make_batch, tiny_dataset
 from torch import nn
 
 from capo.batch import SceneBatch
-from capo.data import FrameDataset
 from capo.objectives import PlannerWeightedObjective, build_objective
 from capo.objectives.gradient import control_gradient
 from capo.predictors.r2p2 import R2P2Predictor
 from capo.registry import OBJECTIVES, UnknownNameError, make_planner
 from capo.train import TrainConfig, train
 from planners.base import PlannerInput
-from scenarios.jaywalk import JaywalkConfig
 
-sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode does not put tests/ on the path
-from test_counterfactual import PLANNER_NAMES, ROAD, make_batch  # noqa: E402  (shared scene builder)
-
-T, P = 8, 3
-SCENARIO = replace(JaywalkConfig(), future_steps=T, past_steps=P)
 SMALL = {"control_error": {"k": 3}, "grad_pred": {"k": 2}, "cf_mean": {"k": 3}, "cf_max": {"k": 3}}
 WEIGHTED = ("grad_pred", "grad_true", "cf_mean", "cf_max", "attention_weight")
 WEIGHT_TERMS = {"w_mean", "w_max", "w_zero_frac", "w_all_zero", "w_ess", "w_max_over_mean", "event_lift",
@@ -192,22 +184,6 @@ def test_sensitivity_path_is_used_and_matches_autograd() -> None:
 # --- gradient weights: finite differences against autograd --------------------------------------
 
 
-def approaching_batch(gaps: tuple[float, float, float]) -> SceneBatch:
-    """Agent 0 walks towards the ego inside its lane (float64): a unique closest point per scene.
-
-    (A pedestrian crossing at constant x has T tied closest points: autograd puts the whole
-    derivative on one of them, central differences half of it on each, so the L1 norms differ.)
-    """
-    batch = make_batch(b=3, n=3, t=T, p=P)
-    steps = torch.arange(-P + 1, T + 1, dtype=torch.float64) * ROAD.dt
-    start = batch.ego[:, 0].double() + torch.tensor(gaps, dtype=torch.float64)
-    track = torch.stack([start[:, None] - 1.5 * steps, torch.full((3, P + T), ROAD.lane_center, dtype=torch.float64)],
-                        dim=-1)  # [B, P + T, 2]
-    past, fut = batch.agents_past.double().clone(), batch.agents_future.double().clone()
-    past[:, 0], fut[:, 0] = track[:, :P], track[:, P:]
-    return replace(batch, ego=batch.ego.double(), agents_past=past, agents_future=fut)
-
-
 @pytest.mark.parametrize(("planner_name", "method", "gaps"), [("idm", "autograd", (25.0, 30.0, 40.0)),
                                                                ("mpc", "sensitivity", (12.0, 16.0, 20.0))])
 def test_finite_differences_match_exact_gradients(planner_name: str, method: str, gaps: tuple) -> None:
@@ -364,12 +340,6 @@ def test_control_error_gradient_is_unbiased(differentiable: bool) -> None:
 
 
 # --- training ------------------------------------------------------------------------------------
-
-
-def tiny_dataset(frames: int = 12) -> FrameDataset:
-    b = make_batch(b=frames, n=3, t=T, p=P, seed=3)
-    return FrameDataset(ego=b.ego, ego_past=b.ego_past, ego_future=b.ego_future, agents_past=b.agents_past,
-                        agents_future=b.agents_future, mask=b.mask, episode=torch.arange(frames), road=b.road)
 
 
 def test_train_runs_logs_and_is_deterministic() -> None:

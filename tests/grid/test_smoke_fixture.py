@@ -15,7 +15,7 @@ from typing import Any
 from capo.grid import load_grid_config, report_grid, run_grid
 from capo.report import to_json
 
-FIXTURE = Path(__file__).parent / "fixtures" / "smoke_table.json"
+FIXTURE = Path(__file__).parents[1] / "fixtures" / "smoke_table.json"
 # Episode rows agree across CPUs to float32 round-off only (vectorised reductions differ by
 # SIMD width); a bootstrap bound, a quantile of resampled means, moved by 5.6e-6 relative between
 # two x86 machines on identical code. 1e-4 still catches any change of a result.

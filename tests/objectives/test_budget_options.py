@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from scenes import SCENARIO, T, approaching_batch, tiny_dataset
 
 import capo.train as train_module
 from capo.grid.cells import cell_configs
@@ -19,9 +18,6 @@ from capo.registry import make_planner
 from capo.train import TrainConfig, train
 from planners.base import PlannerInput
 from planners.mpc import MPCPlanner
-
-sys.path.insert(0, str(Path(__file__).parent))  # pytest's importlib mode does not put tests/ on the path
-from test_objectives import SCENARIO, T, approaching_batch, tiny_dataset  # noqa: E402
 
 
 class _Linear:
