@@ -16,7 +16,7 @@ some rules, the selection. Selection rules (``select_on``):
 - ``"objective"``: the scored state with the lowest held-out value of the objective's
   ``metric_key``.
 - ``"auto"``: ``"objective"`` for objectives whose ``metric_key`` is a real quantity
-  (``control_error``), else ``"nll"`` (the rule of the first grids, kept for comparison).
+  (``control_error``), else ``"nll"``.
 
 For the best-state rules the untrained state is never kept, and ``patience`` scorings
 without improvement stop training early.

@@ -146,7 +146,7 @@ def test_third_party_planner_entry_point(tmp_path, install_plugin):
     assert "gentle_brake" in listed.stdout
     grid = subprocess.run([sys.executable, "-m", "capo.cli", "grid", "--preset", "smoke", "--out",
                            str(tmp_path / "grid"), "--workers", "1", "--quiet", 'planners=["gentle_brake"]',
-                           "eval.episodes=2"], capture_output=True, text=True)
+                           "eval.episodes=2", "diagnose.frames=0"], capture_output=True, text=True)
     assert grid.returncode == 0, grid.stdout + grid.stderr
     table = json.loads((tmp_path / "grid" / "table.json").read_text())
     assert set(table["tables"]["gentle_brake"]) == {"nll", "cf_max", "constant_velocity"}

@@ -17,13 +17,15 @@ import pytest
 from capo.grid import ConfigError, cell_configs, load_grid_config, preset_names, run_grid
 from capo.store import ResultStore
 
-SMOKE = ["eval.episodes=2"]
+PAPER_EIGHT = ("nll", "control_error", "grad_pred", "grad_true", "cf_mean", "cf_max", "attention", "attention_weight")
+
+SMOKE = ["eval.episodes=2", "diagnose.frames=0"]  # the diagnose stage has tests of its own
 
 
 def test_presets_load_and_cover_the_paper_protocol():
     assert {"smoke", "quick", "paper"} <= set(preset_names())
     quick = load_grid_config("quick")
-    assert set(quick.planners) == {"idm", "stopper", "mpc"} and len(quick.objectives) == 8
+    assert set(quick.planners) == {"idm", "stopper", "mpc"} and set(quick.objectives) >= set(PAPER_EIGHT)
     assert "oracle" in quick.baselines and len(quick.seeds) == 1
     paper = load_grid_config("paper")
     # Power: >= 3 training seeds x >= 300 paired test episodes, K = 10 / 1 / 5.

@@ -1,4 +1,4 @@
-"""The options that buy time (issue 10): each is explicit, off by default, and does what it says."""
+"""The options that buy time: each is explicit, off by default, and does what it says."""
 
 from __future__ import annotations
 
