@@ -69,7 +69,7 @@ class SafePlan:
     control: Tensor  # [B] m/s^2, as applied
     raw: Tensor  # [B] planner output (NaN where it raised)
     fallback: Tensor  # [B] bool
-    out_of_bounds: Tensor | None = None  # [B] bool, a finite control outside the bounds
+    out_of_bounds: Tensor  # [B] bool, a finite control outside the bounds
 
 
 @dataclass
@@ -82,7 +82,6 @@ class BoundsTally:
     highest: float = float("-inf")  # [m/s^2]
 
     def add(self, plan: SafePlan) -> None:
-        assert plan.out_of_bounds is not None
         self.total += int(plan.raw.numel())
         if plan.out_of_bounds.any():
             outside = plan.raw[plan.out_of_bounds]

@@ -6,7 +6,8 @@ An objective class declares its ``label``, ``latex`` label, ``group`` ("baseline
 (``likelihood_of_family``, the grid's pretraining objective). A predictor class declares
 the same display facts for its reference row (group "reference", never ranked) and its
 test-time ``default_k``. A third-party plugin that sets none of them is shown under its
-registered name, in group "other", after the built-ins. Nothing here is a list of names:
+registered name, in group "other", after the built-ins; label, LaTeX label and position are
+never inherited from a base class. Nothing here is a list of names:
 adding a plugin needs no edit to ``capo/``.
 
 Example::
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any
 
 from capo.registry import OBJECTIVES, PREDICTORS, UnknownNameError
@@ -65,16 +65,18 @@ def _plugin_class(name: str) -> Any | None:
     return None
 
 
-@lru_cache(maxsize=None)
 def display_info(name: str) -> DisplayInfo:
     """Display facts of the objective or predictor registered as ``name`` (raw name if unknown)."""
     cls = _plugin_class(name)
-    label = getattr(cls, "label", None) or name
-    latex = getattr(cls, "latex", None) or latex_escape(label)
+    # Label, LaTeX label and position are read from the class itself, not inherited: a plugin that
+    # subclasses NLLObjective and sets only its label must not show NLL's LaTeX label or take its row.
+    own = vars(cls) if cls is not None else {}
+    label = own.get("label") or name
+    latex = own.get("latex") or latex_escape(label)
     group = getattr(cls, "group", "other")
     if group not in GROUPS:
         group = "other"
-    order = float(getattr(cls, "order", math.inf))
+    order = float(own.get("order", math.inf))
     return DisplayInfo(name, label, latex, group, order)
 
 

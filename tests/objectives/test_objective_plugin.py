@@ -55,3 +55,23 @@ def test_a_smoke_grid_shows_it_in_every_table_under_its_own_label(extra_objectiv
     assert LATEX in (tmp_path / "table.tex").read_text()
     with (tmp_path / "table.csv").open() as f:
         assert LABEL in {r.get("label") for r in csv.DictReader(f)}
+
+
+def test_display_facts_follow_registration_and_are_not_inherited():
+    """A name shown before it is registered is shown with its facts after; a subclass that sets only its
+    label does not take its base's LaTeX label or row position."""
+    from capo.objectives.likelihood import NLLObjective
+    from capo.plugin_info import display_info
+    from capo.registry import OBJECTIVES, register_objective
+
+    class ReweightedNLL(NLLObjective):
+        label = "Reweighted NLL"
+
+    assert display_info("reweighted_nll").group == "other"
+    register_objective("reweighted_nll", ReweightedNLL)
+    try:
+        info = display_info("reweighted_nll")
+        assert (info.label, info.latex, info.order) == ("Reweighted NLL", "Reweighted NLL", float("inf"))
+        assert display_info("nll").latex == r"R2P2 Gain$_{\mathbf{y}}$" and display_info("nll").order == 0
+    finally:
+        OBJECTIVES.unregister("reweighted_nll")
