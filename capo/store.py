@@ -25,12 +25,22 @@ Schema (version :data:`SCHEMA_VERSION`)::
     artifacts(cell_hash, kind, path, sha256; PK(cell_hash, kind))
     diagnostics(cell_hash PK, status in {done, failed}, settings_json, metrics_json,
                 error, wall_s, finished_at)
+    frontier_points(cell_hash, cruise_speed, k, status in {done, failed}, settings_json,
+                    reuses_cell, error, wall_s, finished_at, versions_json; PK(cell_hash, cruise_speed, k))
+    frontier_episodes(cell_hash, cruise_speed, k, episode_seed, outcome, steps, distance, then the
+                      metric columns of episodes; PK(cell_hash, cruise_speed, k, episode_seed))
 
 ``diagnostics`` holds the grid's diagnose stage (:mod:`capo.diagnose`): one row per done
 cell, the open-loop metrics as JSON (NaN as null) and the settings they were computed
 with (frames, seed). A store written before the table existed gets it, empty, on open
 (``CREATE TABLE IF NOT EXISTS``; the schema version is unchanged). A cell that runs again
 loses its diagnosis with its other rows.
+
+``frontier_points`` / ``frontier_episodes`` hold the grid's frontier stage (:mod:`capo.frontier`):
+a done cell's test episodes rerun at another cruise speed [m/s] and test-time K, one point per
+(cell, cruise speed, K), written in one transaction with its episodes (a point has episode rows
+if and only if it is ``done``). A point with ``reuses_cell = 1`` is the cell's default operating
+point: its episodes are the cell's own rows, not copied. A cell that runs again loses its points.
 
 Timestamps are ISO-8601 UTC strings. NaN floats are stored as NULL and read back as
 ``float("nan")``. A metric column the file lacks (a store written before the metric
@@ -73,6 +83,7 @@ VERSIONED_PACKAGES = ("torch", "capo", "casadi", "osqp", "numpy")
 # so that a registered metric is stored too; the type says how to coerce a value.
 _BASE_COLUMNS = frozenset(name for name, _ in BASE_FIELDS)
 _RUN_KEYS = ("scenario", "planner", "objective", "seed")
+_EPISODE_TABLES = ("episodes", "frontier_episodes")  # tables with one column per episode field
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (
@@ -124,6 +135,30 @@ CREATE TABLE IF NOT EXISTS diagnostics (
     error TEXT,
     wall_s REAL,
     finished_at TEXT
+);
+CREATE TABLE IF NOT EXISTS frontier_points (
+    cell_hash TEXT NOT NULL REFERENCES runs(cell_hash),
+    cruise_speed REAL NOT NULL,
+    k INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('done', 'failed')),
+    settings_json TEXT NOT NULL,
+    reuses_cell INTEGER NOT NULL DEFAULT 0,
+    error TEXT,
+    wall_s REAL,
+    finished_at TEXT,
+    versions_json TEXT,
+    PRIMARY KEY (cell_hash, cruise_speed, k)
+);
+CREATE TABLE IF NOT EXISTS frontier_episodes (
+    cell_hash TEXT NOT NULL,
+    cruise_speed REAL NOT NULL,
+    k INTEGER NOT NULL,
+    episode_seed INTEGER NOT NULL,
+    outcome TEXT NOT NULL CHECK (outcome IN {OUTCOMES!r}),
+    steps INTEGER,
+    distance REAL,
+    PRIMARY KEY (cell_hash, cruise_speed, k, episode_seed),
+    FOREIGN KEY (cell_hash, cruise_speed, k) REFERENCES frontier_points(cell_hash, cruise_speed, k)
 );
 CREATE INDEX IF NOT EXISTS runs_by_cell ON runs (planner, objective, seed);
 """
@@ -262,11 +297,12 @@ class ResultStore:
 
     def _add_metric_columns(self, c: sqlite3.Connection) -> None:
         """Add the episode columns of metrics the file does not have yet (within a transaction)."""
-        have = {r["name"] for r in c.execute("PRAGMA table_info(episodes)")}
         defaults = episode_defaults()
-        for name, kind in episode_fields():
-            if name not in have and name not in _BASE_COLUMNS:
-                c.execute(f"ALTER TABLE episodes ADD COLUMN {_column_sql(name, kind, defaults.get(name))}")
+        for table in _EPISODE_TABLES:
+            have = {r["name"] for r in c.execute(f"PRAGMA table_info({table})")}
+            for name, kind in episode_fields():
+                if name not in have and name not in _BASE_COLUMNS:
+                    c.execute(f"ALTER TABLE {table} ADD COLUMN {_column_sql(name, kind, defaults.get(name))}")
         self._columns = episode_fields()
 
     def _ensure_columns(self) -> tuple[tuple[str, type], ...]:
@@ -312,7 +348,7 @@ class ResultStore:
         return cell_hash(config), fields
 
     def _clear_cell(self, c: sqlite3.Connection, h: str) -> None:
-        for table in ("episodes", "train_logs", "artifacts", "diagnostics"):
+        for table in ("episodes", "train_logs", "artifacts", "diagnostics", "frontier_episodes", "frontier_points"):
             c.execute(f"DELETE FROM {table} WHERE cell_hash = ?", (h,))
 
     def _upsert_run(self, c: sqlite3.Connection, config: Mapping[str, Any], new_attempt: bool,
@@ -411,21 +447,30 @@ class ResultStore:
         Each filter is a value or a collection of values; None means any. Every row
         has the episode columns plus ``scenario, planner, objective, seed, cell_hash``.
         """
-        conds, params = ["r.status = 'done'"], []
-        for column, value in (("r.scenario", scenario), ("r.planner", planner), ("r.objective", objective),
-                              ("r.seed", seed), ("r.cell_hash", cell_hash)):
-            if value is not None:
-                cond, p = _as_filter(column, value)
-                conds.append(cond)
-                params += p
+        conds, params = self._run_filters(scenario=scenario, planner=planner, objective=objective, seed=seed,
+                                          cell_hash=cell_hash)
         kinds, defaults = dict(self._ensure_columns()), episode_defaults()
-        have = {r["name"] for r in self._conn.execute("PRAGMA table_info(episodes)")}
-        columns = ", ".join(f"e.{n}" if n in have else f"NULL AS {n}" for n in kinds)  # read-only: may lack one
         sql = (f"SELECT r.cell_hash, r.scenario, r.planner, r.objective, r.seed, "
-               f"{columns} FROM episodes e JOIN runs r USING (cell_hash) "
+               f"{self._episode_columns('episodes', kinds)} FROM episodes e JOIN runs r USING (cell_hash) "
                f"WHERE {' AND '.join(conds)} ORDER BY r.scenario, r.planner, r.objective, r.seed, e.episode_seed")
         return [{k: _from_db(kinds.get(k), v, defaults.get(k)) for k, v in dict(r).items()}
                 for r in self._conn.execute(sql, params)]
+
+    def _episode_columns(self, table: str, kinds: Mapping[str, type]) -> str:
+        """``e.<field>`` for each episode field, ``NULL AS <field>`` for one ``table`` lacks (read-only)."""
+        have = {r["name"] for r in self._conn.execute(f"PRAGMA table_info({table})")}
+        return ", ".join(f"e.{n}" if n in have else f"NULL AS {n}" for n in kinds)
+
+    @staticmethod
+    def _run_filters(**filters: Any) -> tuple[list[str], list[Any]]:
+        """``r.<key>`` conditions of finished cells for the filters that are not None."""
+        conds, params = ["r.status = 'done'"], []
+        for key, value in filters.items():
+            if value is not None:
+                cond, p = _as_filter(f"r.{key}", value)
+                conds.append(cond)
+                params += p
+        return conds, params
 
     def train_log(self, h: str) -> list[dict[str, Any]]:
         """The cell's training log entries, in logged order."""
@@ -486,3 +531,88 @@ class ResultStore:
                                    "metrics": metrics, "error": r["error"], "wall_s": r["wall_s"],
                                    "finished_at": r["finished_at"]}
         return out
+
+    # -- the frontier stage ---------------------------------------------------------------------------
+
+    def _has_frontier(self) -> bool:
+        return not self.read_only or "frontier_points" in self._tables  # a store written before the stage
+
+    def _write_point(self, c: sqlite3.Connection, h: str, cruise_speed: float, k: int, status: str,
+                     settings: Mapping[str, Any], reuses_cell: bool, error: str | None, wall_s: float | None) -> None:
+        if self.status(h) != "done":
+            raise KeyError(f"cell {h} is not done: only a done cell has frontier points")
+        c.execute("DELETE FROM frontier_episodes WHERE cell_hash = ? AND cruise_speed = ? AND k = ?",
+                  (h, cruise_speed, k))
+        c.execute("INSERT OR REPLACE INTO frontier_points (cell_hash, cruise_speed, k, status, settings_json, "
+                  "reuses_cell, error, wall_s, finished_at, versions_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                  (h, cruise_speed, k, status, canonical_json(settings), int(reuses_cell), error,
+                   None if wall_s is None else float(wall_s), _now(), _versions_json()))
+
+    def finish_frontier_point(self, h: str, cruise_speed: float, k: int, settings: Mapping[str, Any],
+                              rows: Sequence[Mapping[str, Any]], wall_s: float | None = None,
+                              reuses_cell: bool = False) -> None:
+        """Store the done cell ``h``'s point at ``cruise_speed`` [m/s] and ``k`` samples with its episode
+        ``rows`` (:func:`capo.metrics.episode_fields`), computed with ``settings``, in one transaction that
+        replaces an earlier point. ``reuses_cell``: the point is the cell's own test episodes (``rows``
+        empty; they are read from the cell's rows)."""
+        if reuses_cell and rows:
+            raise ValueError("a point that reuses the cell's episodes stores no rows of its own")
+        fields, defaults = self._ensure_columns(), episode_defaults()
+        cruise_speed, k = float(cruise_speed), int(k)
+        with self._transaction() as c:
+            self._write_point(c, h, cruise_speed, k, "done", settings, reuses_cell, None, wall_s)
+            names = [name for name, _ in fields]
+            c.executemany(
+                f"INSERT INTO frontier_episodes (cell_hash, cruise_speed, k, {', '.join(names)}) "
+                f"VALUES (?, ?, ?{', ?' * len(names)})",
+                ((h, cruise_speed, k, *(_to_db(kind, r.get(n, defaults.get(n))) for n, kind in fields)) for r in rows),
+            )
+
+    def fail_frontier_point(self, h: str, cruise_speed: float, k: int, settings: Mapping[str, Any], error: str,
+                            wall_s: float | None = None) -> None:
+        """Record that measuring the point failed (its rows dropped; a later grid run tries again)."""
+        with self._transaction() as c:
+            self._write_point(c, h, float(cruise_speed), int(k), "failed", settings, False, str(error), wall_s)
+
+    def frontier_points(self, status: str | Collection[str] | None = "done",
+                        settings: Mapping[str, Any] | None = None) -> dict[tuple[str, float, int], dict[str, Any]]:
+        """(cell hash, cruise speed [m/s], k) -> ``{"status", "settings", "reuses_cell", "error", "wall_s",
+        "finished_at"}`` of done cells' points; ``settings`` keeps those computed with exactly these."""
+        if not self._has_frontier():
+            return {}
+        where, params = _as_filter("p.status", status) if status is not None else ("1", [])
+        want = None if settings is None else canonical_json(settings)
+        sql = (f"SELECT p.* FROM frontier_points p JOIN runs r USING (cell_hash) WHERE r.status = 'done' AND {where} "
+               f"ORDER BY p.cell_hash, p.cruise_speed, p.k")
+        return {(r["cell_hash"], float(r["cruise_speed"]), int(r["k"])): {
+                    "status": r["status"], "settings": json.loads(r["settings_json"]),
+                    "reuses_cell": bool(r["reuses_cell"]), "error": r["error"], "wall_s": r["wall_s"],
+                    "finished_at": r["finished_at"]}
+                for r in self._conn.execute(sql, params) if want is None or r["settings_json"] == want}
+
+    def frontier_episodes(self, *, scenario: Any = None, planner: Any = None, objective: Any = None,
+                          seed: Any = None, cell_hash: Any = None) -> list[dict[str, Any]]:
+        """Episode rows of every done frontier point, joined with their run keys.
+
+        Each row has the episode columns plus ``scenario, planner, objective, seed, cell_hash, kind``
+        (``trained`` / ``baseline``), ``cruise_speed`` [m/s] and ``k``; a point that reuses its cell's
+        episodes gives the cell's rows. Filters as in :meth:`episodes`.
+        """
+        if not self._has_frontier():
+            return []
+        conds, params = self._run_filters(scenario=scenario, planner=planner, objective=objective, seed=seed,
+                                          cell_hash=cell_hash)
+        kinds, defaults = dict(self._ensure_columns()), episode_defaults()
+        keys = ("r.cell_hash, r.scenario, r.planner, r.objective, r.seed, json_extract(r.config_json, '$.kind') AS "
+                "kind, p.cruise_speed, p.k")
+        where = " AND ".join([*conds, "p.status = 'done'"])
+        own = (f"SELECT {keys}, {self._episode_columns('frontier_episodes', kinds)} FROM frontier_episodes e "
+               f"JOIN frontier_points p USING (cell_hash, cruise_speed, k) JOIN runs r USING (cell_hash) "
+               f"WHERE {where} AND p.reuses_cell = 0")
+        reused = (f"SELECT {keys}, {self._episode_columns('episodes', kinds)} FROM episodes e "
+                  f"JOIN frontier_points p USING (cell_hash) JOIN runs r USING (cell_hash) "
+                  f"WHERE {where} AND p.reuses_cell = 1")
+        sql = f"{own} UNION ALL {reused} ORDER BY 2, 3, 4, 5, 7, 8, episode_seed"
+        floats = {**kinds, "cruise_speed": float}
+        return [{k: _from_db(floats.get(k), v, defaults.get(k)) for k, v in dict(r).items()}
+                for r in self._conn.execute(sql, params + params)]

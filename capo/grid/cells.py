@@ -86,17 +86,18 @@ class Cell:
         return f"{self.planner}/{self.objective}/s{self.seed}"
 
 
-def planner_spec_json(name: str) -> str:
-    """The canonical JSON spec of the registered planner ``name`` (its default configuration)."""
+def planner_spec_json(name: str, options: dict[str, Any] | None = None) -> str:
+    """The canonical JSON spec of the registered planner ``name`` with ``options`` (default: its defaults)."""
     from capo.registry import make_planner
 
-    return json.dumps(make_planner(name).spec(), sort_keys=True)
+    return json.dumps(make_planner(name, **(options or {})).spec(), sort_keys=True)
 
 
 def make_cell(cfg: GridConfig, planner: str, objective: str, seed: int, spec_json: str | None = None) -> Cell:
     """The trained cell (planner, objective, seed) of a grid config."""
     # Independent data per seed: the collection seed is the training seed.
-    return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json or planner_spec_json(planner),
+    spec_json = spec_json or planner_spec_json(planner, cfg.planner_options.get(planner))
+    return Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec_json,
                 objective=objective, seed=seed, kind="trained", eval=cfg.eval, collect=replace(cfg.collect, seed=seed),
                 train=replace(cfg.train, seed=seed),
                 objective_options_json=json.dumps(cfg.objective_options.get(objective, {}), sort_keys=True),
@@ -111,7 +112,7 @@ def cell_configs(cfg: GridConfig) -> list[Cell]:
                     *(episode_list("collect", seed, cfg.collect.episodes) for seed in cfg.seeds))
     cells = []
     for planner in cfg.planners:
-        spec = planner_spec_json(planner)
+        spec = planner_spec_json(planner, cfg.planner_options.get(planner))
         for name in cfg.baselines:
             cells.append(Cell(scenario=cfg.scenario, planner=planner, planner_spec_json=spec, objective=name, seed=0,
                               kind="baseline", eval=cfg.eval))

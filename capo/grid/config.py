@@ -9,6 +9,7 @@ it, raised when the grid is loaded, not when a cell fails.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field, fields
@@ -82,6 +83,42 @@ class DiagnoseGridConfig:
 
 
 @dataclass(frozen=True)
+class FrontierGridConfig:
+    """The grid's frontier stage (``[frontier]``): every chosen arm measured at several cruise speeds.
+
+    A point is (cell, cruise speed, test-time K), its episodes the cell's own test episodes
+    (common random numbers across arms, speeds and K). Not part of any cell's hash
+    (:meth:`capo.grid.cells.Cell.to_dict`): switching it on, or adding speeds, runs only the
+    missing points. The point at the road's limit with the cell's own K is the cell's rows.
+    """
+
+    # [m/s] cruise speeds (planners.base.RoadSpec.cruise_speed), each in (0, the road's limit];
+    # empty = stage off. The limit itself is the cells' default operating point.
+    cruise_speeds: tuple[float, ...] = ()
+    episodes: int = 0  # [episodes] per point, the first of the cells' test episodes; 0 = eval.episodes
+    objectives: tuple[str, ...] = ()  # trained arms measured; empty = every objective of the grid
+    baselines: tuple[str, ...] = ()  # reference predictors measured; empty = every baseline of the grid
+    # [samples] test-time K measured besides eval.k_learned for every trained arm, at extra_k_speeds
+    extra_k_learned: tuple[int, ...] = ()
+    extra_k_speeds: tuple[float, ...] = ()  # [m/s] where extra_k_learned is measured; empty = every cruise speed
+    extra_k_oracle: tuple[int, ...] = ()  # [samples] besides eval.k_oracle for the oracle, at every cruise speed
+
+    def __post_init__(self) -> None:
+        for where, speeds in (("cruise_speeds", self.cruise_speeds), ("extra_k_speeds", self.extra_k_speeds)):
+            bad = [s for s in speeds if not (math.isfinite(s) and s > 0.0)]
+            if bad:
+                raise ValueError(f"{where} must be positive and finite (m/s), got {bad[0]!r}")
+        missing = sorted(set(self.extra_k_speeds) - set(self.cruise_speeds))
+        if missing:
+            raise ValueError(f"extra_k_speeds must be among cruise_speeds; {missing[0]:g} m/s is not")
+        if self.episodes < 0:
+            raise ValueError(f"episodes must be >= 0 (0 = eval.episodes), got {self.episodes}")
+        bad_k = [k for k in (*self.extra_k_learned, *self.extra_k_oracle) if k < 1]
+        if bad_k:
+            raise ValueError(f"extra_k_learned and extra_k_oracle must be >= 1 sample, got {bad_k[0]}")
+
+
+@dataclass(frozen=True)
 class GridConfig:
     """A whole grid: scenario x planners x (objectives x seeds + baselines)."""
 
@@ -98,8 +135,13 @@ class GridConfig:
     # Per-objective options (``[objective_options.grad_pred]`` in TOML), passed to the objective of
     # every trained cell with that name; part of those cells' hash. E.g. ``smooth_directions``.
     objective_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # Per-planner options (``[planner_options.mpc]`` in TOML): fields of the planner's config, e.g.
+    # ``eps_refine``; part of the planner's spec, so of every cell of that planner's hash.
+    planner_options: dict[str, dict[str, Any]] = field(default_factory=dict)
     # The diagnose stage after the cells (``[diagnose]``); not in any cell's hash.
     diagnose: DiagnoseGridConfig = field(default_factory=DiagnoseGridConfig)
+    # The frontier stage after the diagnose stage (``[frontier]``); not in any cell's hash.
+    frontier: FrontierGridConfig = field(default_factory=FrontierGridConfig)
     # Write every trained cell's epoch records (capo.train.EpochRecord) as TensorBoard scalars
     # under <out>/tensorboard/<planner>/<objective>/s<seed> (needs the tensorboard extra); not in any
     # cell's hash (a finished cell is not rerun to write them)
@@ -139,12 +181,52 @@ class GridConfig:
                 option_type(**options)
             except (ValueError, TypeError) as exc:
                 raise ConfigError(f"field {where!r}: {exc}") from None
+        self._validate_planner_options()
+        self._validate_frontier()
         if not self.seeds:
             raise ConfigError("field 'seeds': at least one training seed is needed")
         if not self.planners:
             raise ConfigError("field 'planners': at least one planner is needed")
         if self.cell_timeout_s < 0:
             raise ConfigError(f"field 'cell_timeout_s' must be >= 0 s (0 = no limit), got {self.cell_timeout_s}")
+
+
+    def _validate_planner_options(self) -> None:
+        from capo.registry import PLANNERS, UnknownNameError, make_planner
+
+        for name, options in self.planner_options.items():
+            where = f"planner_options.{name}"
+            try:
+                PLANNERS.get(name)
+            except UnknownNameError as exc:
+                raise ConfigError(f"field {where!r}: {exc}") from None
+            if not isinstance(options, Mapping):
+                raise ConfigError(f"field {where!r} must be a table, got {type(options).__name__}")
+            try:
+                make_planner(name, **options)
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(f"field {where!r}: {exc}") from None
+
+    def _validate_frontier(self) -> None:
+        f = self.frontier
+        for where, chosen, grid in (("frontier.objectives", f.objectives, self.objectives),
+                                    ("frontier.baselines", f.baselines, self.baselines)):
+            unknown = [n for n in chosen if n not in grid]
+            if unknown:
+                raise ConfigError(f"field {where!r}: {unknown[0]!r} is not in the grid's "
+                                  f"{where.split('.')[1]} ({', '.join(grid) or 'none'})")
+        if f.cruise_speeds:
+            from capo.evaluate import road_spec
+            from capo.scenarios import scenario_config
+
+            limit = road_spec(scenario_config(self.scenario, "test")).speed_limit
+            above = [s for s in f.cruise_speeds if s > limit]
+            if above:
+                raise ConfigError(f"field 'frontier.cruise_speeds': {above[0]:g} m/s is above the road's limit "
+                                  f"{limit:g} m/s (scenario {self.scenario!r})")
+        if f.episodes > self.eval.episodes:
+            raise ConfigError(f"field 'frontier.episodes': {f.episodes} is more than eval.episodes "
+                              f"({self.eval.episodes}); a point runs the first of the cells' test episodes")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -257,5 +339,5 @@ def load_grid_config(preset: str = "quick", overrides: Sequence[str] = ()) -> Gr
     return cfg
 
 
-__all__ = ["BASELINES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "GridConfig", "build",
+__all__ = ["BASELINES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "FrontierGridConfig", "GridConfig", "build",
            "parse_override", "preset_names", "load_grid_config"]

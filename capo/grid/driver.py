@@ -6,7 +6,9 @@ shared NLL pretrainings (``train.init = "pretrained"``), phase 3 runs the cells.
 *diagnose stage* (``[diagnose] frames > 0``), scores every done cell of the grid that has no
 diagnosis with the current settings open-loop on held-out frames (:mod:`capo.diagnose`) and
 stores the metrics in the store's ``diagnostics`` table; a rerun on a finished store runs
-only the missing diagnoses.
+only the missing diagnoses. Phase 5, the *frontier stage* (``[frontier] cruise_speeds``), reruns
+the chosen done cells' test episodes at other cruise speeds and test-time K
+(:mod:`capo.grid.frontier_stage`); a rerun measures only the missing points.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from capo.grid.cells import (
 )
 from capo.grid.config import GridConfig
 from capo.grid.executors import TaskFailure, make_executor, report_progress, report_stage
+from capo.grid.frontier_stage import run_frontier_stage
 from capo.progress import Progress
 
 
@@ -45,6 +48,8 @@ class GridSummary:
     wall_s: float
     diagnosed: int = 0  # cells diagnosed by this run (the diagnose stage)
     diagnose_failed: list[str] = field(default_factory=list)  # "label: error" of failed diagnoses
+    frontier_points: int = 0  # frontier points measured by this run (the frontier stage)
+    frontier_failed: list[str] = field(default_factory=list)  # "point: error" of failed frontier points
 
 
 def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int = 1, address: str | None = None,
@@ -106,10 +111,11 @@ def run_grid(cfg: GridConfig, out: Path, executor: str = "local", workers: int =
                         stages.write("train", result.cell.label, result.train_s, cell=result.cell)
                         stages.write("eval", result.cell.label, result.eval_s, cell=result.cell)
                 diagnosed, diagnose_failed = _diagnose_stage(cfg, cells, store, ex, out, bar, stages)
+                measured, frontier_failed = run_frontier_stage(cfg, cells, store, ex, out, bar, stages)
         finally:
             ex.close()
     return GridSummary(len(cells), skipped, len(todo), failed, hashes, time.perf_counter() - start, diagnosed,
-                       diagnose_failed)
+                       diagnose_failed, measured, frontier_failed)
 
 
 # ----------------------------------------------------------------------------- tasks and their failures
