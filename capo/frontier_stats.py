@@ -77,6 +77,11 @@ MODEL = "constant_velocity"
 PERFECT = "oracle"
 DEFAULT_ANCHORS = (REFERENCE, PERFECT)
 DEFAULT_MARGIN = 0.1
+INTERPOLATION_RULE = ("linear along each seed's curve in cruise-speed order at the first segment that brackets "
+                      "the target (the lowest cruise speed that reaches it), never extrapolated; the arm's value is "
+                      "the mean over its seeds")
+MATCHED_RATE_RULE = ("inverse interpolation, the same rule, on the arm's mean curve (per cruise speed, the mean over "
+                     "seeds of speed and rate)")
 
 
 @dataclass(frozen=True, order=True)
@@ -242,6 +247,7 @@ class FrontierAnalysis:
     seed: int
     level: float
     margin: float  # [-] share of the common speed range left out at either end for default targets
+    anchors: tuple[str, ...]  # predictors whose default operating points are the default targets
     rows: int
     duplicates: int
     conflicts: int
@@ -671,7 +677,23 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
         foresight += [matched_at_speed(boot, cv, oracle, s, quantity, level) for s in t.speeds]
     return FrontierAnalysis(arm_curves(boot, level), tuple(all_targets), tuple(headline), tuple(matched_rate),
                             tuple(f_targets), tuple(foresight), reference, model, perfect, quantity, resamples, seed,
-                            level, margin, data.rows, data.duplicates, data.conflicts, tuple(notes))
+                            level, margin, tuple(anchors), data.rows, data.duplicates, data.conflicts, tuple(notes))
+
+
+def default_target_rule(margin: float, anchors: Sequence[str]) -> str:
+    """The default target speeds' rule (:func:`default_targets`), as printed."""
+    return (f"inside every seed curve of the compared arms, {margin:.0%} of their common range off each end: the "
+            f"default operating points (mean speed at the highest cruise speed) of {' and '.join(anchors)}, clipped "
+            f"into it; filled to two with its ends (value of foresight: those of the two compared predictors)")
+
+
+def bootstrap_rule(resamples: int, seed: int, level: float) -> str:
+    """How the intervals were computed, as printed under the tables."""
+    return (f"{int(round(100 * level))}% percentile intervals from {resamples} two-level bootstrap replicates "
+            f"(seed {seed}): per planner, training seeds drawn with replacement (the same seeds for every trained "
+            f"arm), then test episodes (the same episodes for every arm, seed and cruise speed), every curve and "
+            f"interpolation recomputed; a replicate in which a target falls outside a drawn curve is dropped from "
+            f"the interval and counted (Dropped)")
 
 
 # -- text ----------------------------------------------------------------------------------------
@@ -703,10 +725,8 @@ def matched_text(m: Matched) -> str:
 
 def format_analysis(analysis: FrontierAnalysis) -> str:
     """The analysis as text: the targets and rule, then one line per comparison, then the notes."""
-    pct = int(round(100 * analysis.level))
-    lines = [f"Matched-speed statistics: {analysis.resamples} two-level bootstrap replicates (training seeds, then "
-             f"test episodes, shared by every arm), seed {analysis.seed}, {pct}% percentile intervals; "
-             f"{analysis.rows} rows, {analysis.duplicates} duplicates dropped."]
+    lines = [f"Matched-speed statistics: {bootstrap_rule(analysis.resamples, analysis.seed, analysis.level)}; "
+             f"interpolation {INTERPOLATION_RULE}; {analysis.rows} rows, {analysis.duplicates} duplicates dropped."]
     for title, targets, results in (
             (f"{analysis.quantity} − {analysis.reference} at matched speed", analysis.targets, analysis.headline),
             (f"speed − {analysis.reference} at matched {analysis.quantity} rate", (), analysis.matched_rate),
