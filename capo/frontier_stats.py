@@ -293,6 +293,9 @@ def frontier_data(rows: Iterable[Mapping[str, Any]]) -> FrontierData:
         seen[key] = value
         arm = ArmKey(str(row["scenario"]), str(row["planner"]), str(row["objective"]), int(row["k"]))
         seed = int(row["seed"])
+        if row["kind"] not in ("trained", "baseline"):
+            raise ValueError(f"a frontier row's kind must be 'trained' or 'baseline', got {row['kind']!r} "
+                             f"({arm.planner}/{arm.label} seed {seed})")
         cells[(arm, seed)].add(key[0])
         kinds[arm].add(str(row["kind"]))
         by_arm[arm][(seed, key[1], key[3])] = value
@@ -312,9 +315,9 @@ def frontier_data(rows: Iterable[Mapping[str, Any]]) -> FrontierData:
     universe = {g: tuple(sorted(e)) for g, e in sorted(episodes.items())}
     arms = {}
     for arm in sorted(by_arm):
-        kind = "baseline" if kinds[arm] == {"baseline"} else "trained"
         if len(kinds[arm]) > 1:
             raise ValueError(f"{arm.planner}/{arm.label} has rows of kinds {sorted(kinds[arm])}")
+        (kind,) = kinds[arm]
         values = by_arm[arm]
         seeds = tuple(sorted({s for s, _, _ in values}))
         if kind == "baseline" and len(seeds) > 1:

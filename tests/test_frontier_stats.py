@@ -143,6 +143,14 @@ def test_two_cells_for_one_arm_and_seed_is_an_error() -> None:
         frontier_data(rows + other)
 
 
+def test_rows_need_a_known_kind_and_outcome() -> None:
+    row = arm_rows("nll", (10.0, 12.0, 14.0), nll_rate)[0]
+    with pytest.raises(ValueError, match="kind must be"):
+        frontier_data([dict(row, kind=None)])  # a baseline taken for a trained arm would follow seed 0's draws
+    with pytest.raises(ValueError, match="unknown outcome"):
+        frontier_data([dict(row, outcome="crash")])
+
+
 def test_conflicting_duplicates_are_counted_and_the_first_kept() -> None:
     rows = arm_rows("nll", (10.0, 12.0, 14.0), nll_rate)
     flipped = dict(rows[0], outcome="success")  # rows[0] is a collision
