@@ -33,10 +33,15 @@ so nothing is resampled on its own:
   the seed's mean speed equals the target; the arm's value is the mean over its (drawn) seeds;
   ``arm − reference`` per replicate. A replicate in which the target falls outside the curve
   of any drawn seed of either arm is dropped from the interval and counted (``dropped_*``).
-- **speed at matched rate** (:func:`matched_at_rate`): inverse interpolation on the arm's mean
-  curve (per cruise speed, the mean over drawn seeds of speed and rate): per-seed collision
-  rates of a trained arm often share no value at all, and a per-seed inverse would then be
-  undefined in every replicate.
+- **speed at matched rate** (:func:`matched_at_rate`): on the arm's mean curve (per cruise
+  speed, the mean over drawn seeds of speed and rate; per-seed collision rates of a trained
+  arm often share no value at all, so a per-seed inverse would be undefined in every
+  replicate), the *fastest* speed at which the rate crosses the target
+  (:func:`fastest_crossing`): the fastest the arm drives at that rate or below. A rate curve is
+  noisy and often non-monotone; "fastest" is the frontier's reading. Undefined where the
+  curve never crosses the target, or where its fastest point is still below it (the speed
+  would only be a lower bound). The default target rates are the reference's mean-curve
+  rate at each target speed, so the reference's own value is close to that speed.
 - **intervals**: percentile intervals over the kept replicates; point values on the measured
   data (all seeds and episodes once).
 - **default target speeds** (:func:`default_targets`): the common range of the compared arms
@@ -80,8 +85,10 @@ DEFAULT_MARGIN = 0.1
 INTERPOLATION_RULE = ("linear along each seed's curve in cruise-speed order at the first segment that brackets "
                       "the target (the lowest cruise speed that reaches it), never extrapolated; the arm's value is "
                       "the mean over its seeds")
-MATCHED_RATE_RULE = ("inverse interpolation, the same rule, on the arm's mean curve (per cruise speed, the mean over "
-                     "seeds of speed and rate)")
+MATCHED_RATE_RULE = ("on the arm's mean curve (per cruise speed, the mean over seeds of speed and rate), the fastest "
+                     "speed at which the rate crosses the target, linearly; undefined where it never does or where "
+                     "the curve's fastest point is still below it; target rates: the reference's mean-curve rate at "
+                     "each target speed")
 
 
 @dataclass(frozen=True, order=True)
@@ -418,6 +425,22 @@ def bootstrap_frontier(data: FrontierData, resamples: int = 2000, seed: int = 0,
 
 # -- interpolation and seed means ----------------------------------------------------------------
 
+def _segments(x: np.ndarray, y: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per segment of curves [..., C]: whether its ends bracket ``target`` in ``x`` (ends included, finite
+    ends only) and ``y`` there, linearly (a segment flat at the target: the mean of its ends), NaN
+    elsewhere: ([..., C - 1], [..., C - 1]); and whether two bracketing segments disagree [...]."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    x0, x1, y0, y1 = x[..., :-1], x[..., 1:], y[..., :-1], y[..., 1:]
+    with np.errstate(invalid="ignore"):
+        inside = (np.minimum(x0, x1) <= target) & (target <= np.maximum(x0, x1)) & np.isfinite(y0) & np.isfinite(y1)
+        dx = x1 - x0
+        frac = np.where(dx != 0.0, (target - x0) / np.where(dx != 0.0, dx, 1.0), 0.5)
+    values = np.where(inside, y0 + frac * (y1 - y0), np.nan)
+    spread = (np.max(np.where(inside, values, -np.inf), axis=-1, initial=-np.inf)
+              - np.min(np.where(inside, values, np.inf), axis=-1, initial=np.inf))
+    return inside, values, inside.any(axis=-1) & (spread > 1e-12)
+
+
 def first_crossing(x: np.ndarray, y: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray]:
     """``y`` where ``x`` first reaches ``target`` along the last axis (the curve in cruise-speed order).
 
@@ -426,21 +449,27 @@ def first_crossing(x: np.ndarray, y: np.ndarray, target: float) -> tuple[np.ndar
     target: the mean of its ends), NaN when no segment does (never extrapolated; a NaN end
     brackets nothing); ``ambiguous``: a later segment brackets it too with another value.
     """
-    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    x0, x1, y0, y1 = x[..., :-1], x[..., 1:], y[..., :-1], y[..., 1:]
-    with np.errstate(invalid="ignore"):
-        inside = (np.minimum(x0, x1) <= target) & (target <= np.maximum(x0, x1)) & np.isfinite(y0) & np.isfinite(y1)
-        dx = x1 - x0
-        frac = np.where(dx != 0.0, (target - x0) / np.where(dx != 0.0, dx, 1.0), 0.5)
-    values = np.where(inside, y0 + frac * (y1 - y0), np.nan)
+    inside, values, ambiguous = _segments(x, y, target)
     if values.shape[-1] == 0:
-        return np.full(x.shape[:-1], np.nan), np.zeros(x.shape[:-1], dtype=bool)
+        return np.full(values.shape[:-1], np.nan), ambiguous
     first = np.argmax(inside, axis=-1)[..., None]
-    value = np.take_along_axis(values, first, axis=-1)[..., 0]
+    return np.take_along_axis(values, first, axis=-1)[..., 0], ambiguous
+
+
+def fastest_crossing(rate: np.ndarray, speed: np.ndarray, target: float) -> tuple[np.ndarray, np.ndarray]:
+    """The fastest mean speed at which a curve's ``rate`` crosses ``target``, and whether it crosses it at others.
+
+    ``rate`` [-], ``speed`` [m/s]: [..., C]. NaN where no segment brackets the target, or where
+    the curve's fastest point has a lower rate (the arm is safer than the target there, so the
+    fastest speed at that rate or below is only bounded from below).
+    """
+    _, values, ambiguous = _segments(rate, speed, target)
+    best = np.max(np.where(np.isnan(values), -np.inf, values), axis=-1, initial=-np.inf)
+    ok = np.isfinite(rate) & np.isfinite(speed)
+    top = np.argmax(np.where(ok, speed, -np.inf), axis=-1)[..., None]
+    top_rate = np.where(ok.any(axis=-1), np.take_along_axis(rate, top, axis=-1)[..., 0], np.nan)
     with np.errstate(invalid="ignore"):
-        spread = np.where(inside.any(axis=-1), np.nanmax(values, axis=-1, initial=-np.inf)
-                          - np.nanmin(values, axis=-1, initial=np.inf), 0.0)
-    return value, spread > 1e-12
+        return np.where(np.isfinite(best) & ~(top_rate < target), best, np.nan), ambiguous
 
 
 def seed_mean(x: np.ndarray, w: np.ndarray, strict: bool) -> np.ndarray:
@@ -528,17 +557,35 @@ def matched_at_speed(boot: FrontierBootstrap, arm: ArmKey, reference: ArmKey, ta
 
 def matched_at_rate(boot: FrontierBootstrap, arm: ArmKey, reference: ArmKey, target: float,
                     given: str = "collision", level: float = 0.95) -> Matched:
-    """Mean speed [m/s] of ``arm`` minus ``reference`` where their mean curves reach rate ``target`` [-]."""
+    """Mean speed [m/s] of ``arm`` minus ``reference``: the fastest at which each mean curve has rate ``target`` [-].
+
+    (:func:`fastest_crossing` per replicate on the seed-weighted mean curves.)
+    """
     if given not in RATES:
         raise ValueError(f"speed is compared at a matched rate ({', '.join(RATES)}), got {given!r}")
     _check(boot, arm, reference)
     per_arm = {}
     for key in dict.fromkeys((arm, reference)):
-        pts, w = boot.points[key], boot.weights[key]
-        rate, speed = seed_mean(pts[QUANTITIES.index(given)], w, False), seed_mean(pts[_SPEED], w, False)
-        v, amb = first_crossing(rate, speed, target)  # [1 + B]
-        per_arm[key] = (v, amb, () if np.isfinite(v[0]) else (f"{key.objective} (mean curve)",))
+        rate, speed = mean_curve(boot, key, given)
+        v, amb = fastest_crossing(rate, speed, target)  # [1 + B]
+        missed = () if np.isfinite(v[0]) else (f"{key.objective} (mean curve: {_no_speed(rate[0], speed[0], target)})",)
+        per_arm[key] = (v, amb, missed)
     return _matched(arm, reference, given, target, "speed", per_arm, level)
+
+
+def _no_speed(rate: np.ndarray, speed: np.ndarray, target: float) -> str:
+    """Why a measured mean curve [C] has no fastest speed at rate ``target``."""
+    if np.isfinite(first_crossing(rate, speed, target)[0]):
+        return "below that rate at its fastest point"
+    if not np.isfinite(rate).any():
+        return "no point"
+    return "below that rate throughout" if np.nanmax(rate) < target else "above that rate throughout"
+
+
+def mean_curve(boot: FrontierBootstrap, arm: ArmKey, quantity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(rate [-], mean speed [m/s]) of an arm's seed-weighted mean curve: each [1 + B, C] (row 0 measured)."""
+    pts, w = boot.points[arm], boot.weights[arm]
+    return seed_mean(pts[QUANTITIES.index(quantity)], w, False), seed_mean(pts[_SPEED], w, False)
 
 
 # -- targets -------------------------------------------------------------------------------------
@@ -631,9 +678,9 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
     (default: every trained objective but the reference) minus the reference, ``quantity`` at
     each target speed; ``targets`` [m/s]: for every planner, or per planner name; default
     :func:`default_targets` over the compared arms with ``anchors`` (at the same K, else the
-    anchor's highest K). Speed at matched rate: at the reference's headline value at each
-    target. Foresight, per planner and K of ``perfect``: ``model`` (at that K, else its
-    lowest) minus ``perfect``, targets inside both curves (anchors: the two arms).
+    anchor's highest K). Speed at matched rate: at the rate of the reference's mean curve at
+    each target speed. Foresight, per planner and K of ``perfect``: ``model`` (at that K, else
+    its lowest) minus ``perfect``, targets inside both curves (anchors: the two arms).
     """
     data = frontier_data(rows)
     boot = bootstrap_frontier(data, resamples, seed)
@@ -663,7 +710,8 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
         for speed in t.speeds:
             rows_at = [matched_at_speed(boot, a, ref, speed, quantity, level) for a in compared]
             headline += rows_at
-            rate = rows_at[0].reference_value.value
+            ref_rate, ref_speed = mean_curve(boot, ref, quantity)
+            rate = float(first_crossing(ref_speed[0], ref_rate[0], speed)[0])  # the reference's mean-curve rate
             if math.isfinite(rate):
                 matched_rate += [matched_at_rate(boot, a, ref, rate, quantity, level) for a in compared]
     for oracle in sorted(a for a in keys if a.objective == perfect):

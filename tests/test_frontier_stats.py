@@ -21,6 +21,7 @@ from capo.frontier_stats import (
     arm_curves,
     bootstrap_frontier,
     default_targets,
+    fastest_crossing,
     first_crossing,
     format_analysis,
     frontier_data,
@@ -108,6 +109,19 @@ def test_first_crossing_flat_segment_and_missing_point() -> None:
     # A missing middle point breaks the curve: nothing between its neighbours.
     x = np.array([10.0, np.nan, 14.0])
     assert math.isnan(first_crossing(x, np.array([0.02, 0.04, 0.06]), 12.0)[0])
+
+
+def test_fastest_crossing_reads_the_frontier_of_a_noisy_rate_curve() -> None:
+    # Collision rate 2 -> 4 -> 3 -> 5 % at 10 / 12 / 14 / 16 m/s: 3.5 % is crossed three times; the fastest the
+    # arm drives at 3.5 % or less is 14.5 m/s (between its 3 % and 5 % points).
+    speed, rate = np.array([10.0, 12.0, 14.0, 16.0]), np.array([0.02, 0.04, 0.03, 0.05])
+    value, ambiguous = fastest_crossing(rate, speed, 0.035)
+    assert value == pytest.approx(14.5) and ambiguous
+    value, ambiguous = fastest_crossing(rate, speed, 0.045)  # crossed once
+    assert value == pytest.approx(15.5) and not ambiguous
+    # Below the target at its fastest point: only a lower bound, so undefined; never at the target: undefined.
+    assert math.isnan(fastest_crossing(np.array([0.02, 0.04, 0.03]), speed[:3], 0.035)[0])
+    assert math.isnan(fastest_crossing(rate, speed, 0.06)[0]) and math.isnan(fastest_crossing(rate, speed, 0.01)[0])
 
 
 def test_first_crossing_is_vectorised_over_leading_axes() -> None:
@@ -202,7 +216,7 @@ def test_a_target_outside_a_curve_is_reported_not_extrapolated() -> None:
     assert m.dropped_reference == 100 and m.diff.replicates == 0 and m.diff.dropped == 100
     assert "outside the curve of nll seed 0, nll seed 1, nll seed 2 (not extrapolated)" in matched_text(m)
     # The inverse too: cf_max never collides in 5 % of episodes.
-    assert matched_at_rate(boot, CF, NLL, 0.05).outside == ("cf_max (mean curve)",)
+    assert matched_at_rate(boot, CF, NLL, 0.05).outside == ("cf_max (mean curve: below that rate throughout)",)
 
 
 def test_replicates_where_the_target_leaves_a_resampled_curve_are_dropped_and_counted() -> None:
@@ -294,7 +308,7 @@ def test_analysis_headline_matched_rate_and_foresight() -> None:
     # second is past its curve and reported.
     assert [m.target for m in a.matched_rate] == [pytest.approx(0.04), pytest.approx(0.056)]
     assert a.matched_rate[0].diff.value == pytest.approx(3.0)
-    assert a.matched_rate[1].outside == ("cf_max (mean curve)",)
+    assert a.matched_rate[1].outside == ("cf_max (mean curve: below that rate throughout)",)
     # Foresight: constant velocity (K = 1, the only K it has) against the oracle at K = 1 and at K = 5.
     by_k = {m.reference.k: [] for m in a.foresight}
     for m in a.foresight:

@@ -174,7 +174,7 @@ def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str) -> t
                                   results, "Arm", rate, ref, "%", analysis.level, rules))
     for k, results in sorted(_group(analysis.matched_rate, scenario, planner).items()):
         out.append(_matched_table(f"Planner {name}, K = {k}: mean speed against {ref} at matched "
-                                  f"{analysis.quantity} rate ({ref}'s rate at each target speed)",
+                                  f"{analysis.quantity} rate (that of {ref}'s mean curve at each target speed)",
                                   results, "Arm", "Speed", ref, "m/s", analysis.level))
     results = [m for ms in _group(analysis.foresight, scenario, planner).values() for m in ms]
     if results:

@@ -42,7 +42,8 @@ def test_markdown_has_the_protocol_the_headline_and_what_was_left_out(analysis: 
     assert rows[0].endswith("| 0 / 200 | 0 |")
     # The speed at nll's 5.6 %: past cf_max's curve, said so under the table, not extrapolated.
     assert "| R2P2 Weight_pik, K = 1 | 5.60 % collision | n/a |" in md
-    assert "*cf_max (K = 1) at 5.60 % collision: outside the curve of cf_max (mean curve); not extrapolated*" in md
+    assert ("*cf_max (K = 1) at 5.60 % collision: outside the curve of cf_max (mean curve: below that rate "
+            "throughout); not extrapolated*") in md
     assert "value of foresight, Constant velocity − Oracle distribution" in md
     assert "| Oracle distribution, K = 5 | 9.20 m/s |" in md
 
@@ -62,7 +63,7 @@ def test_csv_and_json_are_in_printed_units(analysis: FrontierAnalysis) -> None:
     assert [float(r["diff"]) for r in head] == [pytest.approx(-1.5), pytest.approx(-2.3)]
     rate = [r for r in rows if r["section"] == "matched_rate"]
     assert float(rate[0]["target"]) == pytest.approx(4.0) and float(rate[0]["diff"]) == pytest.approx(3.0)
-    assert rate[1]["diff"] == "nan" and rate[1]["outside"] == "cf_max (mean curve)"
+    assert rate[1]["diff"] == "nan" and rate[1]["outside"] == "cf_max (mean curve: below that rate throughout)"
     assert int(rate[1]["dropped"]) + int(rate[1]["replicates"]) == 200
     data = json.loads(json.dumps(frontier_json(analysis), allow_nan=False))
     assert data["matched_rate"][1]["diff"] is None and data["matched_speed"][0]["diff"] == pytest.approx(-1.5)
