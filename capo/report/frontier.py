@@ -20,7 +20,6 @@ Rates print in %, their differences in percentage points (pp), speeds in m/s.
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import os
@@ -361,14 +360,14 @@ def plot_frontier(analysis: FrontierAnalysis, scenario: str, planner: str, path:
     ax = fig.subplots()
     curves = _curves_of(analysis, scenario, planner)
     ks = sorted({c.arm.k for c in curves})
-    colours = (f"C{i}" for i in itertools.count())  # matplotlib's colour cycle, modulo its length
+    trained = sorted({c.arm.objective for c in curves if display_info(c.arm.objective).ranked}, key=order_key)
+    colour_of = {o: f"C{i}" for i, o in enumerate(trained)}  # a colour per objective, a marker per K
     for c in curves:
         pts = [p for p in c.points if math.isfinite(p.speed.value) and math.isfinite(p.collision.value)]
         if not pts:
             continue
         reference = not display_info(c.arm.objective).ranked
-        colour = "0.25" if reference and c.arm.objective == analysis.perfect else (
-            "0.55" if reference else next(colours))
+        colour = colour_of.get(c.arm.objective) or ("0.25" if c.arm.objective == analysis.perfect else "0.55")
         x = [p.speed.value for p in pts]
         y = [_PCT * p.collision.value for p in pts]
         lo = [_PCT * (p.collision.ci_low if math.isfinite(p.collision.ci_low) else p.collision.value) for p in pts]
