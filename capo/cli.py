@@ -76,13 +76,14 @@ def cmd_frontier(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from capo.diagnose import diagnosis_json, format_diagnosis, run_diagnose
+    from capo.diagnose import DiagnoseConfig, diagnosis_json, format_diagnosis, run_diagnose
     from capo.grid import load_grid_config
 
-    _require_positive(frames=args.frames)
+    _require_positive(frames=args.frames, batch_episodes=args.batch_episodes)
     collect = load_grid_config(args.preset, [f"scenario={args.scenario}"]).collect
+    diag = DiagnoseConfig() if args.batch_episodes is None else DiagnoseConfig(batch_episodes=args.batch_episodes)
     result = run_diagnose(args.planner, args.predictor, frames=args.frames, seed=args.seed, scenario=args.scenario,
-                          root=Path(args.out), collect=collect)
+                          root=Path(args.out), collect=collect, diag=diag)
     print(diagnosis_json(result) if args.json else format_diagnosis(args.planner, args.predictor, result))
     return 0
 
@@ -436,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", required=True)
     p.add_argument("--predictor", required=True, help="registered name or a .safetensors checkpoint")
     p.add_argument("--frames", type=int, default=200, help="held-out test-configuration frames")
+    p.add_argument("--batch-episodes", type=int, default=None,
+                   help="episodes recorded in lockstep (default: capo.diagnose.DiagnoseConfig's; few frames need few)")
     p.add_argument("--seed", type=int, default=0, help="diagnostic-episode seed list")
     p.add_argument("--preset", default="quick", help="preset whose collect options fit the CV spread")
     p.add_argument("--out", default="capo-results", help="cache of frames and datasets")

@@ -1,7 +1,7 @@
 """Fixtures shared by every test folder.
 
-Plain helpers live in importable modules beside this file (``tests/scenes.py``); pytest puts
-``tests/`` on the path (``pythonpath`` in pyproject.toml).
+Plain helpers live in importable modules beside this file (``tests/scenes.py``, ``tests/stores.py``);
+pytest puts ``tests/`` on the path (``pythonpath`` in pyproject.toml).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
+from stores import SmokeStore, run_smoke_grid
 
 try:
     import tomllib
@@ -51,3 +52,12 @@ def install_plugin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callabl
             return stack.enter_context(installed_package(source, tmp_path_factory.mktemp("plugin")))
 
         yield install
+
+
+@pytest.fixture(scope="session")
+def smoke_store(tmp_path_factory: pytest.TempPathFactory) -> SmokeStore:
+    """The smoke grid, run once by ``capo grid`` for every test that needs a finished store.
+
+    Read it in place; copy it (``stores.copy_store``) before anything writes to it.
+    """
+    return run_smoke_grid(tmp_path_factory.mktemp("smoke") / "store")

@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from stores import copy_store, reuse_caches
 
 from capo.cli import main
 
@@ -86,13 +87,12 @@ def test_train_then_eval_checkpoint(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["episodes"] == 1
 
 
-def test_grid_table_plot(tmp_path, capsys):
-    out = tmp_path / "res"
-    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet"]) == 0
+def test_grid_table_plot(smoke_store, tmp_path, capsys):
+    # the shared store is `capo grid --preset smoke --out DIR --workers 1 --quiet` run on an empty DIR
     for name in ("table.md", "table.tex", "table.csv", "table.json", "results.sqlite"):
-        assert (out / name).exists()
-    first = capsys.readouterr().out
-    assert "0 already done" in first
+        assert (smoke_store.path / name).exists()
+    assert "3 cells: 0 already done, 3 run, 0 failed" in smoke_store.printed
+    out = copy_store(smoke_store, tmp_path / "res")
     assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet"]) == 0
     assert "3 already done, 0 run" in capsys.readouterr().out
     for fmt in ("md", "latex", "csv", "json"):
@@ -165,15 +165,20 @@ def test_register_planner_in_process():
         PLANNERS.unregister("stopper_copy")
 
 
-def test_diagnose_json_prints_the_named_keys(tmp_path, capsys):
+def test_diagnose_json_prints_the_named_keys(smoke_store, tmp_path, capsys):
+    reuse_caches(smoke_store, tmp_path)  # the smoke preset's expert data, which the CV spread is fitted on
     assert main(["diagnose", "--planner", "idm", "--predictor", "constant_velocity", "--frames", "8",
-                 "--preset", "smoke", "--out", str(tmp_path), "--json"]) == 0
+                 "--batch-episodes", "1", "--preset", "smoke", "--out", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("nll", "ade", "fde", "min_ade", "phantom_brake_rate", "missed_brake_rate", "weighted_nll",
                 "weighted_ade"):
         assert key in out
-    assert out["frames"] >= 1 and out["nll"] is not None  # the CV Gaussian was fitted, so it has an NLL
-    assert main(["diagnose", "--planner", "idm", "--predictor", "oracle", "--frames", "0"]) == 2
+    assert out["frames"] == 8 and out["nll"] is not None  # the CV Gaussian was fitted, so it has an NLL
+    (frames,) = (tmp_path / "diagnose").glob("diagnose-idm-*.json")  # recorded here, one episode at a time
+    assert json.loads(frames.read_text())["diagnose"]["batch_episodes"] == 1
+    for bad in (["--frames", "0"], ["--batch-episodes", "0"]):
+        assert main(["diagnose", "--planner", "idm", "--predictor", "oracle", *bad]) == 2
+        assert f"{bad[0]} must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_grid_help_lists_every_override_field(capsys):

@@ -10,6 +10,7 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+from stores import copy_store
 
 from capo.diagnose import KEYS
 from capo.grid import cell_configs, driver, load_grid_config, report_grid, run_grid
@@ -17,9 +18,11 @@ from capo.grid.config import ConfigError
 from capo.report import build_report, metric_correlations, rank_correlation, to_csv, to_json, to_latex, to_markdown
 from capo.store import ResultStore
 
-# The smoke grid, smaller still: constant velocity + 2 trained cells of one planner (the oracle's closed
-# loop is the slowest cell, so its diagnosis is tested on its own on the grid's frames).
-TINY = ["eval.episodes=2", "diagnose.frames=8", "diagnose.batch_episodes=2"]
+# The shared smoke store (tests/conftest.py): constant velocity + 2 trained cells of one planner, diagnosed
+# on 16 frames recorded 4 episodes at a time (the oracle's closed loop is the slowest cell, so its diagnosis
+# is tested on its own on the grid's frames).
+FRAMES, BATCH = 16, 4
+SETTINGS = {"frames": FRAMES, "seed": 0, "batch_episodes": BATCH}
 
 
 def _stages(out: Path, stage: str = "diagnose") -> list[dict]:
@@ -27,11 +30,12 @@ def _stages(out: Path, stage: str = "diagnose") -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory) -> tuple[Path, object]:
-    out = tmp_path_factory.mktemp("diag-grid")
-    summary = run_grid(load_grid_config("smoke", TINY), out, progress=False)
+def grid(smoke_store) -> tuple[Path, object]:
+    """The smoke store's folder (read only) and its grid summary."""
+    summary = smoke_store.summary
     assert not summary.failed and not summary.diagnose_failed, (summary.failed, summary.diagnose_failed)
-    return out, summary
+    assert dataclasses.asdict(load_grid_config("smoke").diagnose) == SETTINGS
+    return smoke_store.path, summary
 
 
 def test_the_diagnose_config_leaves_cell_hashes_alone():
@@ -52,9 +56,9 @@ def test_every_done_cell_gets_its_diagnostics(grid):
         objectives = {r["cell_hash"]: r["objective"] for r in store.runs()}
     assert set(diags) == set(summary.hashes) and summary.diagnosed == len(summary.hashes) == 3
     for h, d in diags.items():
-        assert d["status"] == "done" and d["settings"] == {"frames": 8, "seed": 0, "batch_episodes": 2}
+        assert d["status"] == "done" and d["settings"] == SETTINGS
         m = d["metrics"]
-        assert set(KEYS) <= set(m) and m["frames"] == 8
+        assert set(KEYS) <= set(m) and m["frames"] == FRAMES
         assert math.isfinite(m["ade"]) and 0 <= m["phantom_brake_rate"] <= 1 and 0 <= m["missed_brake_rate"] <= 1
         assert math.isfinite(m["nll"]), objectives[h]  # learned models, and constant velocity's fitted spread
     # The stage log: the planner's frames once, then one line per cell, with wall seconds.
@@ -67,20 +71,20 @@ def test_every_done_cell_gets_its_diagnostics(grid):
 
 def test_the_oracle_is_scored_on_the_frames_stored_samples(grid):
     out, _ = grid
-    cfg = load_grid_config("smoke", TINY)
+    cfg = load_grid_config("smoke")
     cv = next(c for c in cell_configs(cfg) if c.objective == "constant_velocity")
     oracle = dataclasses.replace(cv, objective="oracle")
-    result = driver.diagnose_cell_task(oracle, str(out), 8, 0, None, cfg.collect, 2)
+    result = driver.diagnose_cell_task(oracle, str(out), FRAMES, 0, None, cfg.collect, BATCH)
     assert result.error is None, result.error
     m = result.metrics
     assert math.isnan(m["nll"]) and math.isnan(m["weighted_nll"])  # no likelihood
-    assert 0 < m["min_ade"] <= m["ade"] and m["frames"] == 8 and m["prediction_fallbacks"] == 0
+    assert 0 < m["min_ade"] <= m["ade"] and m["frames"] == FRAMES and m["prediction_fallbacks"] == 0
 
 
-def test_a_rerun_computes_no_diagnosis_again(grid):
-    out, _ = grid
+def test_a_rerun_computes_no_diagnosis_again(grid, tmp_path):
+    out = copy_store(grid[0], tmp_path / "store")
     before = len(_stages(out))
-    summary = run_grid(load_grid_config("smoke", TINY), out, progress=False)
+    summary = run_grid(load_grid_config("smoke"), out, progress=False)
     assert summary.ran == 0 and summary.diagnosed == 0 and not summary.diagnose_failed
     assert len(_stages(out)) == before
 
@@ -108,7 +112,7 @@ def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path
     from capo.cli import main
 
     # --workers 0: the tasks run in this process, where the monkeypatch is
-    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "0", "--quiet", *TINY]) == 1
+    assert main(["grid", "--preset", "smoke", "--out", str(out), "--workers", "0", "--quiet"]) == 1
     printed = capsys.readouterr().out
     assert "0 run, 0 failed" in printed and "diagnose failed: idm/cf_max/s0: RuntimeError: boom" in printed
     with ResultStore(out / "results.sqlite") as store:
@@ -120,12 +124,12 @@ def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path
     for h, d in same.items():
         assert d["metrics"]["ade"] == pytest.approx(ref[h]["metrics"]["ade"])
     monkeypatch.setattr(driver, "diagnose_cell_task", real)
-    second = run_grid(load_grid_config("smoke", TINY), out, progress=False)  # only the failed one again
+    second = run_grid(load_grid_config("smoke"), out, progress=False)  # only the failed one again
     assert second.diagnosed == 1 and not second.diagnose_failed
     # Other settings: every cell is diagnosed again (the frames are new).
     with ResultStore(out / "results.sqlite") as store:
-        assert len(store.diagnostics(settings={"frames": 8, "seed": 0, "batch_episodes": 2})) == 3
-        assert store.diagnostics(settings={"frames": 9, "seed": 0, "batch_episodes": 2}) == {}
+        assert len(store.diagnostics(settings=SETTINGS)) == 3
+        assert store.diagnostics(settings={**SETTINGS, "frames": FRAMES + 1}) == {}
 
 
 def test_the_report_shows_the_diagnostic_columns_and_correlations(grid):

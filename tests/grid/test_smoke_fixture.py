@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from capo.grid import load_grid_config, report_grid, run_grid
+from capo.grid import cell_configs, load_grid_config, report_grid
 from capo.report import to_json
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "smoke_table.json"
@@ -48,9 +48,13 @@ def _assert_close(a: Any, b: Any, where: str = "table") -> None:
         assert a == b, f"{where}: {a!r} != {b!r}"
 
 
-def test_smoke_grid_reproduces_the_committed_table(tmp_path: Path) -> None:
-    summary = run_grid(load_grid_config("smoke"), tmp_path, workers=1, progress=False)
+def test_smoke_grid_reproduces_the_committed_table(smoke_store) -> None:
+    """The shared smoke store is the docstring's command; its table.json and the report read back agree."""
+    summary = smoke_store.summary
     assert not summary.failed, summary.failed
-    table = json.loads(json.dumps(to_json(report_grid(tmp_path, summary.hashes))))
-    expected = json.loads(FIXTURE.read_text())
-    _assert_close(_strip_timing(table), _strip_timing(expected))
+    assert summary.hashes == [c.hash for c in cell_configs(load_grid_config("smoke"))]
+    expected = _strip_timing(json.loads(FIXTURE.read_text()))
+    written = json.loads((smoke_store.path / "table.json").read_text())
+    table = json.loads(json.dumps(to_json(report_grid(smoke_store.path, summary.hashes))))
+    for got in (written, table):
+        _assert_close(_strip_timing(got), expected)
