@@ -10,6 +10,7 @@ from torch import Tensor, nn
 from torch.distributions import Categorical, Independent, MixtureSameFamily, Normal
 
 from capo.batch import SceneBatch
+from capo.predictors import native
 from capo.predictors.base import Predictor, sample_uniform, standard_normal
 from capo.predictors.r2p2 import N_ROAD_FEATURES, agent_frames, road_features, road_layout
 from capo.scenarios import default_config
@@ -87,12 +88,15 @@ class MixtureDecoder(nn.Module):
         self.out = nn.Linear(hidden, modes * 4)
         self.logits = nn.Linear(context, modes)
 
-    def forward(self, context: Tensor, prior: Tensor, valid: Tensor | None = None) -> MixtureSameFamily:
+    def forward(self, context: Tensor, prior: Tensor, valid: Tensor | None = None,
+                native_gru: bool = False) -> MixtureSameFamily:
         """context [..., C], prior [..., T, 2] (m) -> mixture with batch [...], event [T, 2].
 
         ``valid`` [...] (bool, optional): only these rows are decoded; the others get the
         prior as mean, unit scale and uniform mode weights (placeholders for masked agents).
         Each row is computed on its own, so the valid rows come out as without the mask.
+        ``native_gru``: the GRU through :func:`capo.predictors.native.gru_sequence` (autograd off;
+        the same numbers).
         """
         lead = context.shape[:-1]
         ctx = context.reshape(-1, context.shape[-1])  # [M', C]
@@ -105,7 +109,12 @@ class MixtureDecoder(nn.Module):
         tau = torch.linspace(0.0, 1.0, self.horizon, dtype=ctx.dtype)
         inputs = torch.cat([ctx[:, None].expand(-1, self.horizon, -1),
                             tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
-        out, _ = self.gru(inputs, torch.tanh(self.init(ctx))[None])  # [M', T, H]
+        h0 = torch.tanh(self.init(ctx))
+        if native_gru:
+            g = self.gru
+            out = native.gru_sequence(inputs, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0, h0=h0)
+        else:
+            out, _ = self.gru(inputs, h0[None])  # [M', T, H]
         raw = self.out(out).unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
         lag = self._lag.to(raw.dtype)
         loc = prior_rows[:, None] + self.step_scale * (lag @ raw[..., :2])
@@ -166,6 +175,9 @@ class AttentionPredictor(Predictor):
     name = "attention"
     has_likelihood = True
     trainable = True
+    # Without autograd, sample's GRUs run through capo.predictors.native where it can be built (the same
+    # numbers, bit for bit, with far fewer torch calls); False: torch's GRU modules (the reference).
+    fast_sampling = True
 
     def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, **options: Any) -> None:
         scenario = scenario if scenario is not None else default_config()
@@ -213,7 +225,12 @@ class AttentionPredictor(Predictor):
             rows, row_origin = rows[index], row_origin[index]
         feats = road_features(rows, rows[:, 0], row_origin, dt=self.dt, layout=self.layout,
                               position_scale=c.position_scale, velocity_scale=c.velocity_scale)
-        _, h = self.agent_encoder(feats)
+        if valid_only and self._fast():
+            g = self.agent_encoder
+            h = native.gru_sequence(feats, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0,
+                                    outputs=False)[None]
+        else:
+            _, h = self.agent_encoder(feats)
         h = h[0] if index is None else h.new_zeros(b * n, h.shape[-1]).index_copy(0, index, h[0])
         vel = (past_rel[..., -1, :] - past_rel[..., -2, :]) / self.dt if past_rel.shape[2] > 1 else past_rel[..., -1, :]
         return h.unflatten(0, (b, n)), vel, origin
@@ -221,7 +238,14 @@ class AttentionPredictor(Predictor):
     def _agent_dist(self, h_agent: Tensor, vel: Tensor, valid: Tensor | None) -> MixtureSameFamily:
         """The agent decoder (it reads each agent's own encoding only), on ``valid`` rows if given."""
         steps = torch.arange(1, self.horizon + 1, dtype=vel.dtype) * self.dt  # [T] s
-        return self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None], valid=valid)
+        return self.agent_decoder(h_agent, vel[..., None, :] * steps[:, None], valid=valid,
+                                  native_gru=valid is not None and self._fast())
+
+    def _fast(self) -> bool:
+        """Whether the GRUs of the sampling path run through the compiled kernels (``fast_sampling``,
+        autograd off, float32 weights, a C compiler)."""
+        return (self.fast_sampling and not torch.is_grad_enabled()
+                and self.relative.weight.dtype == torch.float32 and native.available())
 
     def forward(self, batch: SceneBatch) -> AttentionOutput:
         c, dtype = self.config, self.relative.weight.dtype

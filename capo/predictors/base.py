@@ -72,6 +72,35 @@ def standard_normal(batch: SceneBatch, k: int, horizon: int, dtype: torch.dtype 
     return z.to(dtype)
 
 
+def standard_normal_rows(batch: SceneBatch, index: Tensor, k: int, horizon: int,
+                         dtype: torch.dtype = torch.float32) -> Tensor:
+    """``standard_normal(batch, k, horizon, dtype).flatten(0, 1)[index]``: [V, K, T, 2], drawn for the agent
+    slots ``index`` [V] (into the flattened ``B * N``) alone, the same numbers bit for bit.
+
+    Needs ``batch.noise_seed`` (the closed loop). Every number is its counter's hash, so only the counters
+    change: slot ``s`` of episode ``e`` holds counters ``s * K * T * 2 ...`` of ``e``'s stream, as in the
+    ``[N, K, T, 2]`` block that :class:`scenarios.noise.CounterNoise` draws. ``log`` and ``cos`` of torch
+    round alike wherever an element lies in its tensor, and the rest is exact arithmetic.
+    """
+    if batch.noise_seed is None:
+        raise ValueError("standard_normal_rows needs batch.noise_seed (closed-loop noise)")
+    from scenarios.noise import _GOLDEN, _TWO53, CounterNoise, _shr, box_muller, splitmix64
+
+    n = batch.mask.shape[1]
+    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
+    width = k * horizon * 2
+    episode = torch.div(index, n, rounding_mode="floor")
+    counters = (index - episode * n)[:, None] * width + torch.arange(width, dtype=torch.int64)  # [V, K*T*2]
+
+    def uniform(stream: int) -> Tensor:  # CounterNoise.uniform at these counters (CounterNoise._bits)
+        base = splitmix64(noise.seed_keys ^ (noise.step * 1_000_003 + stream * 7_919 + 1))[episode]  # [V]
+        bits = _shr(splitmix64(base[:, None] + counters * _GOLDEN), 11).to(torch.float64)
+        return ((bits + 0.5) / _TWO53).to(torch.float32)
+
+    z = box_muller(uniform(_PREDICTION_STREAM), uniform(_PREDICTION_STREAM + 1))
+    return z.to(dtype).reshape(-1, k, horizon, 2)
+
+
 def sample_uniform(batch: SceneBatch, k: int) -> Tensor:
     """Uniforms ``[B, N, K]`` in (0, 1) (e.g. a mixture component per sample), keyed like :func:`standard_normal`."""
     b, n = batch.mask.shape

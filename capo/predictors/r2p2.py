@@ -11,7 +11,8 @@ import torch
 from torch import Tensor, nn
 
 from capo.batch import SceneBatch
-from capo.predictors.base import Predictor, standard_normal
+from capo.predictors import native
+from capo.predictors.base import Predictor, standard_normal, standard_normal_rows
 from capo.scenarios import default_config
 from scenarios.base import RoadLayout, ScenarioConfig
 
@@ -262,6 +263,10 @@ class R2P2Predictor(Predictor):
     has_likelihood = True
     trainable = True
     scripted = True  # without autograd, sample through the TorchScript decoder (same numbers, less overhead)
+    # Without autograd, draw the closed-loop noise for the valid agents only and decode through the compiled
+    # decoder (capo.predictors.native) where it can be built: the same numbers, bit for bit, at a fraction
+    # of the cost. False: the path of the reference (the whole noise array, the decoder above).
+    fast_sampling = True
 
     def __init__(self, scenario: ScenarioConfig | None = None, seed: int = 0, **options: Any) -> None:
         scenario = scenario if scenario is not None else default_config()
@@ -305,6 +310,11 @@ class R2P2Predictor(Predictor):
         return road_features(rel, prev, origin, dt=self.dt, layout=self.layout,
                              position_scale=c.position_scale, velocity_scale=c.velocity_scale)
 
+    def _fast(self) -> bool:
+        """Whether the compiled kernels run (``fast_sampling``, autograd off, float32 weights, a C compiler)."""
+        return (self.fast_sampling and not torch.is_grad_enabled() and self.head.weight.dtype == torch.float32
+                and native.available())
+
     def _encode(self, batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Valid agents only: -> (index [V] into the flattened B*N, h0 [1, V, H], S_-1 relative [V, 2],
         origin [V, 2])."""
@@ -314,7 +324,12 @@ class R2P2Predictor(Predictor):
         past_rel = past_rel.to(dtype).flatten(0, 1)[index]  # [V, P, 2]
         origin = origin.to(dtype).flatten(0, 1)[index]  # [V, 2]
         feats = self._features(past_rel, past_rel[:, 0], origin)  # [V, P, F]
-        _, h = self.encoder(feats)
+        if self._fast():
+            gru = self.encoder
+            h = native.gru_sequence(feats, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0,
+                                    outputs=False)[None]
+        else:
+            _, h = self.encoder(feats)
         h0 = torch.tanh(self.init(h))  # [1, V, H]
         prev = past_rel[:, -2] if past_rel.shape[1] > 1 else past_rel[:, -1]
         return index, h0, prev, origin
@@ -404,9 +419,12 @@ class R2P2Predictor(Predictor):
         prev2 = prev.repeat_interleave(k, 0)  # S_{t-2}, relative
         prev1 = torch.zeros_like(prev2)  # S_{t-1}
         origin_k = origin.repeat_interleave(k, 0)
+        fast = self.fast_sampling and not torch.is_grad_enabled()
         if batch.noise_seed is None:  # training: torch's RNG, valid agents only
             z = torch.randn(h.shape[0], self.horizon, 2, dtype=dtype)
-        else:  # closed loop: common random numbers keyed by (episode, step, agent slot)
+        elif fast:  # closed loop: common random numbers keyed by (episode, step, agent slot), drawn for V only
+            z = standard_normal_rows(batch, index, k, self.horizon, dtype).flatten(0, 1)
+        else:
             z = standard_normal(batch, k, self.horizon, dtype).flatten(0, 1)[index].flatten(0, 1)
         gru, c, layout = self.decoder, self.config, self.layout  # the decoder GRU stepped with its own weights
         # Without autograd the one-step features skip road_features' concatenation and difference
@@ -414,13 +432,17 @@ class R2P2Predictor(Predictor):
         # graph sums the gradient into S_{t-2} in another order, which changes training by rounding.
         if step_wise is None:
             step_wise = not torch.is_grad_enabled()
-        # The scripted copy runs the same aten kernels on the same tensors (no fusion), at a fraction
-        # of the interpreter's per-op cost; autograd keeps the eager function.
-        decode = _scripted_decode_steps() if self.scripted and not torch.is_grad_enabled() else decode_steps
-        rel, trace = decode(h, prev2, prev1, origin_k, z, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0,
-                            gru.bias_hh_l0, self.head.weight, self.head.bias, self._s0, self.dt, layout.y_curb_right,
-                            layout.width, layout.landmark_x, layout.landmark_spacing, c.position_scale,
-                            c.velocity_scale, c.mean_scale, c.log_scale_gain, step_wise, with_log_prob)
+        args = (h, prev2, prev1, origin_k, z, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0,
+                self.head.weight, self.head.bias, self._s0, self.dt, layout.y_curb_right, layout.width,
+                layout.landmark_x, layout.landmark_spacing, c.position_scale, c.velocity_scale, c.mean_scale,
+                c.log_scale_gain)
+        if step_wise and not with_log_prob and self._fast():
+            rel, trace = native.decode_steps_native(*args, CURB_SCALE, DOOR_SCALE), None
+        else:
+            # The scripted copy runs the same aten kernels on the same tensors (no fusion), at a fraction
+            # of the interpreter's per-op cost; autograd keeps the eager function.
+            decode = _scripted_decode_steps() if self.scripted and not torch.is_grad_enabled() else decode_steps
+            rel, trace = decode(*args, step_wise, with_log_prob)
         v = index.shape[0]
         rel = rel.unflatten(0, (v, k))  # [V, K, T, 2]
         now = batch.agents_past[:, :, -1].to(dtype).nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)

@@ -1,0 +1,375 @@
+"""R2P2's closed-loop decoder with its elementwise arithmetic in compiled C, its kernels those of torch.
+
+:func:`capo.predictors.r2p2.decode_steps` costs about a hundred small torch operations per step;
+at a few hundred rows each is dominated by its fixed cost (dispatch, allocation, iterator set-up),
+not by its arithmetic. :func:`decode_steps_native` gives the same numbers, bit for bit, with far
+fewer calls:
+
+- every matrix product (``F.linear``/``addmm`` on the same shapes, so the same BLAS call) and every
+  transcendental function (``exp``, ``tanh``, ``sigmoid``, ``cosh``, ``cos``, ``sinh``, ``sin``) is
+  still torch's, on tensors of the same length and layout as in ``decode_steps``: ``cosh``,
+  ``sinh`` and ``sigmoid`` round differently in their vectorised body and in their scalar tail
+  (the last ``n mod 16`` elements on AVX2), so their element positions are kept; ``exp``, ``tanh``,
+  ``cos`` and ``sin`` (MKL's vector maths) round alike wherever an element lies, so their calls
+  may be merged;
+- everything else (additions, products, quotients, minima, ``remainder``, selections) is IEEE
+  single-precision arithmetic, exact given its operands and order: the C code below performs the
+  same operations on the same operands in the same order, compiled without contraction into fused
+  multiply-adds (``-ffp-contract=off``) and without ``-ffast-math``.
+
+The library is compiled once per source text with the system C compiler (``$CC``, else ``cc``)
+into ``$CAPO_CACHE`` (default ``~/.cache/capo``); without a working compiler, or with
+``CAPO_NATIVE=0``, :func:`available` is false and the caller keeps the TorchScript decoder.
+tests/predictors/test_native_decoder.py checks the equality on random and on recorded inputs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+log = logging.getLogger("capo")
+
+# Each function is one stretch of decode_steps between two torch kernels, written operation for
+# operation as decode_steps writes it (the comments name the torch expression).
+_SOURCE = r"""
+#include <math.h>
+
+/* The decoder's state and buffers (float32, contiguous) and its constants; mirrored by _Decoder. */
+typedef struct {
+    long r, steps, hidden, landmarks;
+    float dt, width, landmark_x, half, spacing, ps, vs, cs, ds, ms, gain;
+    float s0[4];
+    float *h, *hn, *p1, *p2, *oxy, *z, *out, *feats, *earg, *ev, *targ, *tv, *gi, *gh, *nw, *raw, *root, *mu,
+          *ch, *co, *sh, *sn, *e;
+} Decoder;
+
+/* torch.minimum: NaN propagates; ties only occur between equal non-negative numbers here. */
+static inline float tmin(float a, float b) {
+    if (a != a) return a;
+    if (b != b) return b;
+    return a < b ? a : b;
+}
+
+/* torch.remainder for floats: fmod, moved into the divisor's sign. */
+static inline float tremainder(float a, float b) {
+    float mod = fmodf(a, b);
+    if ((mod != 0.0f) && ((b < 0.0f) != (mod < 0.0f))) mod += b;
+    return mod;
+}
+
+/* one_step_features up to its exp and tanh, for row i: feats columns 0-5 and 8; earg[i] (curb) and
+   earg[r + i] (landmark) the exp arguments; targ[i] the tanh argument. */
+static inline void features_open_row(const Decoder *d, long i) {
+    float rx = d->p1[2 * i], ry = d->p1[2 * i + 1];
+    float x = rx + d->oxy[2 * i];                        /* rel[..., 0] + origin[..., 0] */
+    float y = ry + d->oxy[2 * i + 1];                    /* rel[..., 1] + (origin[..., 1] - y_curb_right) */
+    float vx = (rx - d->p2[2 * i]) / d->dt;              /* (rel - prev) / dt */
+    float vy = (ry - d->p2[2 * i + 1]) / d->dt;
+    float curb = tmin(fabsf(y), fabsf(y - d->width));    /* minimum(y.abs(), (y - width).abs()) */
+    float depth = tmin(y, d->width - y);                 /* minimum(y, width - y) */
+    float *f = d->feats + 10 * i;
+    f[0] = rx / d->ps;                                   /* rel / position_scale */
+    f[1] = ry / d->ps;
+    f[2] = vx / d->vs;                                   /* vel / velocity_scale */
+    f[3] = vy / d->vs;
+    f[4] = y / d->ps;                                    /* y / position_scale */
+    f[5] = (y - d->width) / d->ps;                       /* (y - width) / position_scale */
+    d->earg[i] = -curb / d->cs;                          /* exp(-curb / curb_scale) */
+    d->targ[i] = depth / d->cs;                          /* tanh(depth / curb_scale) */
+    if (d->landmarks) {
+        /* remainder(x - landmark_x + half, landmark_spacing) - half */
+        float landmark = tremainder((x - d->landmark_x) + d->half, d->spacing) - d->half;
+        f[8] = landmark / d->half;                       /* offset */
+        d->earg[d->r + i] = -fabsf(landmark) / d->ds;    /* exp(-landmark.abs() / door_scale) */
+    } else {
+        f[8] = 0.0f;                                     /* zeros_like(x) */
+        f[9] = 0.0f;
+    }
+}
+
+void features_open(const Decoder *d) {
+    for (long i = 0; i < d->r; i++) features_open_row(d, i);
+}
+
+/* the torch.cat of _features: columns 6 (curb proximity), 7 (on-road), 9 (landmark proximity). */
+void features_close(const Decoder *d) {
+    for (long i = 0; i < d->r; i++) {
+        float *f = d->feats + 10 * i;
+        f[6] = d->ev[i];
+        f[7] = d->tv[i];
+        if (d->landmarks) f[9] = d->ev[d->r + i];
+    }
+}
+
+/* gru_cell: chunked_hgates[0].add_(chunked_igates[0]), chunked_hgates[1].add_(chunked_igates[1]). */
+void gates_open(const Decoder *d) {
+    long w = 3 * d->hidden, n = 2 * d->hidden;
+    for (long i = 0; i < d->r; i++) {
+        const float *restrict gi = d->gi + w * i;
+        float *restrict gh = d->gh + w * i;
+        for (long j = 0; j < n; j++) gh[j] = gh[j] + gi[j];
+    }
+}
+
+/* gru_cell: chunked_igates[2].add(chunked_hgates[2].mul_(reset_gate)), before tanh_. */
+void new_gate_open(const Decoder *d) {
+    long w = 3 * d->hidden, n = d->hidden;
+    for (long i = 0; i < d->r; i++) {
+        const float *restrict gi = d->gi + w * i, *restrict gh = d->gh + w * i;
+        float *restrict nw = d->nw + n * i;
+        for (long j = 0; j < n; j++) {
+            float scaled = gh[2 * n + j] * gh[j];
+            nw[j] = gi[2 * n + j] + scaled;
+        }
+    }
+}
+
+/* gru_cell: (hidden - new_gate).mul_(input_gate).add_(new_gate) into hn (which may be h). */
+void hidden_close(const Decoder *d) {
+    long w = 3 * d->hidden, n = d->hidden;
+    for (long i = 0; i < d->r; i++) {
+        const float *gh = d->gh + w * i, *nw = d->nw + n * i, *h = d->h + n * i;
+        float *hn = d->hn + n * i;
+        for (long j = 0; j < n; j++) {
+            float t = h[j] - nw[j];
+            t = t * gh[n + j];
+            hn[j] = t + nw[j];
+        }
+    }
+}
+
+/* flow_head's s = s0 + log_scale_gain * raw[..., 2:], for row i. */
+static inline void head_s(const Decoder *d, long i, float *s00, float *s01, float *s10, float *s11) {
+    const float *q = d->raw + 6 * i;
+    *s00 = d->s0[0] + d->gain * q[2];
+    *s01 = d->s0[1] + d->gain * q[3];
+    *s10 = d->s0[2] + d->gain * q[4];
+    *s11 = d->s0[3] + d->gain * q[5];
+}
+
+/* expm2 up to its transcendental functions: root = where(small, 1, |x|) (then sqrt_), mu. */
+void head_open(const Decoder *d) {
+    for (long i = 0; i < d->r; i++) {
+        float a, b, c, dd;                               /* s[..., 0, 0], [0, 1], [1, 0], [1, 1] */
+        head_s(d, i, &a, &b, &c, &dd);
+        float half = 0.5f * (a - dd);
+        float x = half * half + b * c;
+        d->mu[i] = 0.5f * (a + dd);
+        d->root[i] = fabsf(x) < 1e-4f ? 1.0f : fabsf(x);
+    }
+}
+
+/* the rest of expm2, S_t = 2 S_{t-1} - S_{t-2} + m_t + e^{s_t} z_t into out[:, t], the state moved
+   on and, before another step, its features up to their exp and tanh. */
+void step_close(const Decoder *d, long t) {
+    for (long i = 0; i < d->r; i++) {
+        const float *q = d->raw + 6 * i;
+        float a, b, c, dd;                               /* s[..., 0, 0], [0, 1], [1, 0], [1, 1] */
+        head_s(d, i, &a, &b, &c, &dd);
+        float half = 0.5f * (a - dd);
+        float x = half * half + b * c;
+        int small = fabsf(x) < 1e-4f;
+        int pos = x > 0.0f;
+        float cosine = pos ? d->ch[i] : d->co[i];
+        float sine = (pos ? d->sh[i] : d->sn[i]) / d->root[i];
+        if (small) {
+            cosine = (1.0f + x / 2.0f) + x * x / 24.0f;
+            sine = (1.0f + x / 6.0f) + x * x / 120.0f;
+        }
+        float ec = d->e[i] * cosine, es = d->e[i] * sine;
+        float e00 = ec + es * half, e01 = es * b, e10 = es * c, e11 = ec - es * half;
+        const float *zt = d->z + 2 * (i * d->steps + t);
+        float b0 = 0.0f, b1 = 0.0f;                      /* bmm: acc = 0; acc += s2[k] * m1[k][j] */
+        b0 += e00 * zt[0];
+        b0 += e01 * zt[1];
+        b1 += e10 * zt[0];
+        b1 += e11 * zt[1];
+        float m0 = d->ms * q[0], m1 = d->ms * q[1];      /* mean_scale * raw[..., :2] */
+        float *p1 = d->p1 + 2 * i, *p2 = d->p2 + 2 * i;
+        float n0 = ((2.0f * p1[0] - p2[0]) + m0) + b0;   /* 2 * prev1 - prev2 + m + (e^s @ z)[..., 0] */
+        float n1 = ((2.0f * p1[1] - p2[1]) + m1) + b1;
+        float *o = d->out + 2 * (i * d->steps + t);
+        o[0] = n0;
+        o[1] = n1;
+        p2[0] = p1[0];
+        p2[1] = p1[1];
+        p1[0] = n0;
+        p1[1] = n1;
+        if (t + 1 < d->steps) features_open_row(d, i);
+    }
+}
+"""
+
+_FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
+_BUFFERS = ("h", "hn", "p1", "p2", "oxy", "z", "out", "feats", "earg", "ev", "targ", "tv", "gi", "gh", "nw", "raw",
+            "root", "mu", "ch", "co", "sh", "sn", "e")
+_CONSTANTS = ("dt", "width", "landmark_x", "half", "spacing", "ps", "vs", "cs", "ds", "ms", "gain")
+
+
+class _Decoder(ctypes.Structure):
+    """The C ``Decoder``: sizes, constants (float32, as torch rounds a Python float for a float32 tensor),
+    ``s0`` and the buffer addresses."""
+
+    _fields_ = ([(name, ctypes.c_long) for name in ("r", "steps", "hidden", "landmarks")]
+                + [(name, ctypes.c_float) for name in _CONSTANTS] + [("s0", ctypes.c_float * 4)]
+                + [(name, ctypes.c_void_p) for name in _BUFFERS])
+
+
+_KERNELS = ("features_open", "features_close", "gates_open", "new_gate_open", "hidden_close", "head_open")
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("CAPO_CACHE") or Path.home() / ".cache" / "capo")
+
+
+@functools.cache
+def _library() -> Optional[ctypes.CDLL]:
+    """The compiled library (built on first use, then loaded from the cache); None if it cannot be built."""
+    if os.environ.get("CAPO_NATIVE", "1") == "0":
+        return None
+    compiler = os.environ.get("CC", "cc")
+    key = hashlib.sha256("\n".join([_SOURCE, compiler, *_FLAGS]).encode()).hexdigest()[:16]
+    path = _cache_dir() / f"r2p2_decoder_{key}.so"
+    try:
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+                src, lib = Path(tmp) / "decoder.c", Path(tmp) / "decoder.so"
+                src.write_text(_SOURCE)
+                subprocess.run([compiler, *_FLAGS, str(src), "-o", str(lib), "-lm"], check=True,
+                               capture_output=True, timeout=120)
+                os.replace(lib, path)  # atomic: a concurrent worker never loads a half-written file
+        library = ctypes.CDLL(str(path))
+    except (OSError, subprocess.SubprocessError) as err:
+        log.debug("native R2P2 decoder unavailable (%s); the TorchScript decoder runs", err)
+        return None
+    for name in _KERNELS:
+        getattr(library, name).argtypes = [ctypes.c_void_p]
+        getattr(library, name).restype = None
+    library.step_close.argtypes, library.step_close.restype = [ctypes.c_void_p, ctypes.c_long], None
+    return library
+
+
+def available() -> bool:
+    """Whether the compiled decoder can run here."""
+    return _library() is not None
+
+
+def _gru_cell(lib: ctypes.CDLL, d: int, h: Tensor, b_hh: Tensor, w_hh_t: Tensor, gh: Tensor, gates: Tensor,
+              nw: Tensor) -> None:
+    """torch.gru_cell of the Decoder's ``h`` [R, H] (also passed here) into its ``hn``, the input gates
+    already in its ``gi`` [R, 3H]; ``gates`` is ``gh[:, :2H]``, the reset and input gates."""
+    torch.addmm(b_hh, h, w_hh_t, out=gh)
+    lib.gates_open(d)
+    gates.sigmoid_()  # rows of 2H: every element in sigmoid's vectorised body, as in gru_cell's [R, H] chunks
+    lib.new_gate_open(d)
+    nw.tanh_()
+    lib.hidden_close(d)
+
+
+def gru_sequence(inputs: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, h0: Tensor | None = None,
+                 outputs: bool = True) -> Tensor:
+    """A one-layer ``nn.GRU(batch_first=True)`` on inputs [M, P, F] from ``h0`` [M, H] (None: zeros).
+
+    Returns its output [M, P, H] (``outputs``; laid out as torch.gru's, a view of a [P, M, H] array) or
+    its last state [M, H]. The same numbers as ``torch.gru``: its input projection (``F.linear`` of the
+    time-major view, one product for all steps), then per step the product of the state and the cell, as
+    in ``gru_cell``. Raises ``RuntimeError`` when :func:`available` is false.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the native R2P2 decoder is not available (no C compiler, or CAPO_NATIVE=0)")
+    m, steps, hidden = inputs.shape[0], inputs.shape[1], w_hh.shape[1]
+    h = torch.zeros(m, hidden) if h0 is None else h0.contiguous()
+    seq = torch.empty(steps, m, hidden) if outputs else None
+    if m == 0 or steps == 0:
+        return seq.transpose(0, 1) if seq is not None else h
+    gi = torch.nn.functional.linear(inputs.transpose(0, 1), w_ih, b_ih).contiguous()  # [P, M, 3H]
+    gh, nw = torch.empty(m, 3 * hidden), torch.empty(m, hidden)
+    gates = gh[:, :2 * hidden]
+    if seq is None:
+        h = h.clone()  # the state is updated in place
+    state = _Decoder(r=m, hidden=hidden, gh=gh.data_ptr(), nw=nw.data_ptr())
+    d, w_hh_t = ctypes.addressof(state), w_hh.t()
+    for t in range(steps):
+        nxt = h if seq is None else seq[t]
+        state.gi, state.h, state.hn = gi[t].data_ptr(), h.data_ptr(), nxt.data_ptr()
+        _gru_cell(lib, d, h, b_hh, w_hh_t, gh, gates, nw)
+        h = nxt
+    return seq.transpose(0, 1) if seq is not None else h
+
+
+def decode_steps_native(h: Tensor, prev2: Tensor, prev1: Tensor, origin: Tensor, z: Tensor, w_ih: Tensor,
+                        w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, head_w: Tensor, head_b: Tensor, s0: Tensor,
+                        dt: float, y_curb_right: float, width: float, landmark_x: float,
+                        landmark_spacing: Optional[float], position_scale: float, velocity_scale: float,
+                        mean_scale: float, log_scale_gain: float, curb_scale: float,
+                        door_scale: float) -> Tensor:
+    """:func:`capo.predictors.r2p2.decode_steps` with ``step_wise`` and without the trace: rel [R, T, 2].
+
+    The same arguments (float32 tensors, autograd off), plus the feature length scales ``curb_scale`` and
+    ``door_scale`` [m] of ``_features``. Raises ``RuntimeError`` when :func:`available` is false.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the native R2P2 decoder is not available (no C compiler, or CAPO_NATIVE=0)")
+    tensors = (h, prev2, prev1, origin, z, w_ih, w_hh, b_ih, b_hh, head_w, head_b, s0)
+    if any(x.dtype != torch.float32 for x in tensors) or (torch.is_grad_enabled() and
+                                                          any(x.requires_grad for x in tensors)):
+        raise TypeError("decode_steps_native takes float32 tensors, autograd off")
+    r, steps, hidden = z.shape[0], z.shape[1], h.shape[1]
+    out = torch.empty(r, steps, 2)
+    if r == 0 or steps == 0:
+        return out
+    landmarks = landmark_spacing is not None
+    spacing = float(landmark_spacing) if landmarks else 1.0
+    n_exp = 2 * r if landmarks else r  # the features' two exps in one call (exp rounds alike anywhere)
+    h = h.clone(memory_format=torch.contiguous_format)
+    buffers = dict(h=h, hn=h,
+                   p1=prev1.clone(memory_format=torch.contiguous_format),
+                   p2=prev2.clone(memory_format=torch.contiguous_format),
+                   oxy=torch.stack([origin[:, 0], origin[:, 1] - y_curb_right], dim=-1),
+                   z=z.contiguous(), out=out, feats=torch.zeros(r, 10), earg=torch.empty(n_exp),
+                   ev=torch.empty(n_exp), gi=torch.empty(r, 3 * hidden), gh=torch.empty(r, 3 * hidden),
+                   nw=torch.empty(r, hidden), raw=torch.empty(r, head_w.shape[0]),
+                   **{name: torch.empty(r) for name in ("targ", "tv", "root", "mu", "ch", "co", "sh", "sn", "e")})
+    state = _Decoder(r=r, steps=steps, hidden=hidden, landmarks=int(landmarks), dt=dt, width=width,
+                     landmark_x=landmark_x, half=0.5 * spacing, spacing=spacing, ps=position_scale,
+                     vs=velocity_scale, cs=curb_scale, ds=door_scale, ms=mean_scale, gain=log_scale_gain,
+                     s0=(ctypes.c_float * 4)(*s0.reshape(4).tolist()),
+                     **{name: buffers[name].data_ptr() for name in _BUFFERS})
+    d = ctypes.addressof(state)
+    b = buffers
+    feats, earg, ev, targ, tv, gi, gh, nw, raw = (b[k] for k in ("feats", "earg", "ev", "targ", "tv", "gi", "gh",
+                                                                  "nw", "raw"))
+    h, root, mu, ch, co, sh, sn, e = (b[k] for k in ("h", "root", "mu", "ch", "co", "sh", "sn", "e"))
+    gates = gh[:, :2 * hidden]
+    w_ih_t, w_hh_t, head_w_t = w_ih.t(), w_hh.t(), head_w.t()
+    lib.features_open(d)
+    for t in range(steps):
+        torch.exp(earg, out=ev)
+        torch.tanh(targ, out=tv)
+        lib.features_close(d)
+        torch.addmm(b_ih, feats, w_ih_t, out=gi)
+        _gru_cell(lib, d, h, b_hh, w_hh_t, gh, gates, nw)
+        torch.addmm(head_b, h, head_w_t, out=raw)
+        lib.head_open(d)
+        root.sqrt_()
+        torch.cosh(root, out=ch)
+        torch.cos(root, out=co)
+        torch.sinh(root, out=sh)
+        torch.sin(root, out=sn)
+        torch.exp(mu, out=e)
+        lib.step_close(d, t)
+    return out
