@@ -1,4 +1,4 @@
-"""Grid configs, resume after SIGKILL, and the Ray executor against the local one."""
+"""Grid configs, resume after SIGKILL, and the Ray executor and the process pool against one local worker."""
 
 from __future__ import annotations
 
@@ -19,7 +19,9 @@ from capo.store import ResultStore
 
 PAPER_EIGHT = ("nll", "control_error", "grad_pred", "grad_true", "cf_mean", "cf_max", "attention", "attention_weight")
 
-SMOKE = ["eval.episodes=2", "diagnose.frames=0"]  # the diagnose stage has tests of its own
+# The smoke grid's cells without its diagnose stage (tested on its own; no part of a cell's hash), so the
+# shared smoke store (tests/conftest.py, one local worker) holds the reference rows.
+SMOKE = ["diagnose.frames=0"]
 
 
 def test_presets_load_and_cover_the_paper_protocol():
@@ -86,11 +88,11 @@ def _same(a: list[tuple], b: list[tuple]) -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("reference")
-    summary = run_grid(load_grid_config("smoke", SMOKE), out, progress=False)
-    assert not summary.failed
-    return out
+def reference(smoke_store) -> Path:
+    """The rows of the smoke grid run uninterrupted on one local worker: the shared smoke store (read only)."""
+    assert not smoke_store.summary.failed
+    assert [c.hash for c in cell_configs(load_grid_config("smoke", SMOKE))] == smoke_store.summary.hashes
+    return smoke_store.path
 
 
 def test_resume_after_sigkill_gives_exactly_the_uninterrupted_rows(reference, tmp_path):

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from stores import reuse_caches
 
 PLUGIN = Path(__file__).parent.parent / "plugins" / "capo_extra_objective"
 NAME, LABEL, LATEX = "lane_nll", "R2P2 Weight_lane", r"R2P2 Weight$_{\mathrm{lane}}$"
@@ -42,7 +43,9 @@ def test_the_registry_reads_the_plugins_facts(extra_objective):
     assert facts["grid"] == facts["defaults"]
 
 
-def test_a_smoke_grid_shows_it_in_every_table_under_its_own_label(extra_objective, tmp_path):
+def test_a_smoke_grid_shows_it_in_every_table_under_its_own_label(extra_objective, smoke_store, tmp_path):
+    # the smoke grid's expert data and diagnostic frames, found by key: its cells train, drive and are diagnosed here
+    reuse_caches(smoke_store, tmp_path, ("datasets", "diagnose"))
     grid = _run("-m", "capo.cli", "grid", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1", "--quiet",
                 f'objectives=["nll", "{extra_objective}"]')
     assert grid.returncode == 0, grid.stdout + grid.stderr
