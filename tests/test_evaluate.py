@@ -136,3 +136,30 @@ def test_road_must_give_every_roadspec_field():
     with pytest.raises(ValueError, match=r"lacks ego_length, ego_width, agent_radius, speed_limit, dt and has "
                                          r"unknown width"):
         road_spec(Partial())
+
+
+@pytest.mark.parametrize("kind,planner,k", [("nll", "idm", 1), ("nll", "stopper", 5), ("nll", "mpc", 1),
+                                            ("attention", "idm", 1), ("attention", "stopper", 5)])
+def test_fast_sampling_leaves_every_row_bit_identical(kind, planner, k):
+    """Closed-loop rows of a committed checkpoint through the compiled kernels (``fast_sampling``, the
+    default) equal the reference path's float for float: stores computed before them stay valid."""
+    from pathlib import Path
+
+    from capo.predictors.checkpoint import load_predictor
+    from capo.registry import make_planner
+
+    torch.set_num_threads(1)
+    checkpoint = next((Path(__file__).resolve().parents[1] / "results/paper/checkpoints").glob(
+        f"idm-{kind}-s0-*.safetensors"))
+    model = load_predictor(checkpoint, scenario=CFG)
+    seeds = episode_seeds(4, 4)
+    model.fast_sampling = False
+    reference = [_results(r) for r in run_episodes(CFG, make_planner(planner), model, seeds, k)]
+    model.fast_sampling = True
+    fast = [_results(r) for r in run_episodes(CFG, make_planner(planner), model, seeds, k)]
+    assert all(math.isfinite(r["ade"]) for r in reference)  # the model's samples were scored
+    for want, got in zip(reference, fast, strict=True):
+        for key in want:
+            same = want[key] == got[key] or (isinstance(want[key], float) and math.isnan(want[key])
+                                             and math.isnan(got[key]))
+            assert same, f"episode {want['episode_seed']} {key}: {want[key]!r} != {got[key]!r}"

@@ -107,15 +107,21 @@ class MixtureDecoder(nn.Module):
         else:
             prior_rows = prior
         tau = torch.linspace(0.0, 1.0, self.horizon, dtype=ctx.dtype)
-        inputs = torch.cat([ctx[:, None].expand(-1, self.horizon, -1),
-                            tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
         h0 = torch.tanh(self.init(ctx))
-        if native_gru:
-            g = self.gru
-            out = native.gru_sequence(inputs, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0, h0=h0)
+        if native_gru:  # the GRU's inputs built time-major [T, M', C + 1], as torch.gru lays them out
+            g, rows = self.gru, ctx.shape[0]
+            inputs = torch.cat([ctx[None].expand(self.horizon, -1, -1), tau[:, None, None].expand(-1, rows, 1)],
+                               dim=-1)
+            out = native.gru_sequence(inputs, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0, h0=h0,
+                                      time_major=True)  # [M', T, H]
+            raw = torch.mm(out.flatten(0, 1), self.out.weight.t()).add_(self.out.bias)  # self.out's numbers
+            raw = raw.view(rows, self.horizon, self.out.out_features)
         else:
+            inputs = torch.cat([ctx[:, None].expand(-1, self.horizon, -1),
+                                tau[None, :, None].expand(ctx.shape[0], -1, 1)], dim=-1)  # [M', T, C + 1]
             out, _ = self.gru(inputs, h0[None])  # [M', T, H]
-        raw = self.out(out).unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
+            raw = self.out(out)
+        raw = raw.unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
         lag = self._lag.to(raw.dtype)
         loc = prior_rows[:, None] + self.step_scale * (lag @ raw[..., :2])
         var = lag.square() @ torch.exp(2.0 * self.log_scale_gain * raw[..., 2:])

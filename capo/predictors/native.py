@@ -1,26 +1,25 @@
-"""R2P2's closed-loop decoder with its elementwise arithmetic in compiled C, its kernels those of torch.
+"""Closed-loop sampling kernels: the arithmetic between torch's kernels compiled, the kernels torch's.
 
-:func:`capo.predictors.r2p2.decode_steps` costs about a hundred small torch operations per step;
-at a few hundred rows each is dominated by its fixed cost (dispatch, allocation, iterator set-up),
-not by its arithmetic. :func:`decode_steps_native` gives the same numbers, bit for bit, with far
-fewer calls:
+R2P2's decoder loop (:func:`capo.predictors.r2p2.decode_steps`) and the GRU cells of both learned
+models cost many small torch operations per step; at a few hundred rows each is dominated by its
+fixed cost (dispatch, allocation, iterator set-up), not by its arithmetic. The functions here give
+the same numbers, bit for bit, with few calls:
 
-- every matrix product (``F.linear``/``addmm`` on the same shapes, so the same BLAS call) and every
-  transcendental function (``exp``, ``tanh``, ``sigmoid``, ``cosh``, ``cos``, ``sinh``, ``sin``) is
-  still torch's, on tensors of the same length and layout as in ``decode_steps``: ``cosh``,
-  ``sinh`` and ``sigmoid`` round differently in their vectorised body and in their scalar tail
-  (the last ``n mod 16`` elements on AVX2), so their element positions are kept; ``exp``, ``tanh``,
-  ``cos`` and ``sin`` (MKL's vector maths) round alike wherever an element lies, so their calls
-  may be merged;
+- every matrix product (the same BLAS call on the same shapes and layouts) and every transcendental
+  function (``exp``, ``tanh``, ``sigmoid``, ``cosh``, ``cos``, ``sinh``, ``sin``, ``sqrt``) is still
+  torch's. ``cosh``, ``sinh`` and ``sigmoid`` round differently in their vectorised body and in their
+  scalar tail (the last ``n mod 16`` elements on AVX2), so they run on tensors of the same length and
+  layout as before; ``exp``, ``tanh``, ``cos``, ``sin`` and ``sqrt`` (MKL's vector maths, not
+  correctly rounded) round alike wherever an element lies, so their calls may be merged;
 - everything else (additions, products, quotients, minima, ``remainder``, selections) is IEEE
-  single-precision arithmetic, exact given its operands and order: the C code below performs the
-  same operations on the same operands in the same order, compiled without contraction into fused
-  multiply-adds (``-ffp-contract=off``) and without ``-ffast-math``.
+  single-precision arithmetic, exact given its operands and their order: the C code below performs
+  the same operations on the same operands in the same order, compiled without contraction into
+  fused multiply-adds (``-ffp-contract=off``) and without ``-ffast-math``.
 
 The library is compiled once per source text with the system C compiler (``$CC``, else ``cc``)
 into ``$CAPO_CACHE`` (default ``~/.cache/capo``); without a working compiler, or with
-``CAPO_NATIVE=0``, :func:`available` is false and the caller keeps the TorchScript decoder.
-tests/predictors/test_native_decoder.py checks the equality on random and on recorded inputs.
+``CAPO_NATIVE=0``, :func:`available` is false and the predictors keep their torch path.
+tests/predictors/test_native_kernels.py checks the equality.
 """
 
 from __future__ import annotations
@@ -47,10 +46,10 @@ _SOURCE = r"""
 
 /* The decoder's state and buffers (float32, contiguous) and its constants; mirrored by _Decoder. */
 typedef struct {
-    long r, steps, hidden, landmarks;
+    long r, steps, hidden, landmarks, seq_stride;
     float dt, width, landmark_x, half, spacing, ps, vs, cs, ds, ms, gain;
     float s0[4];
-    float *h, *hn, *p1, *p2, *oxy, *z, *out, *feats, *earg, *ev, *targ, *tv, *gi, *gh, *nw, *raw, *root, *mu,
+    float *h, *hn, *seq, *p1, *p2, *oxy, *z, *out, *feats, *earg, *ev, *targ, *tv, *gi, *gh, *nw, *raw, *root, *mu,
           *ch, *co, *sh, *sn, *e;
 } Decoder;
 
@@ -135,7 +134,8 @@ void new_gate_open(const Decoder *d) {
     }
 }
 
-/* gru_cell: (hidden - new_gate).mul_(input_gate).add_(new_gate) into hn (which may be h). */
+/* gru_cell: (hidden - new_gate).mul_(input_gate).add_(new_gate) into hn (which may be h) and, if
+   seq is set, into seq too (rows seq_stride apart). */
 void hidden_close(const Decoder *d) {
     long w = 3 * d->hidden, n = d->hidden;
     for (long i = 0; i < d->r; i++) {
@@ -146,6 +146,8 @@ void hidden_close(const Decoder *d) {
             t = t * gh[n + j];
             hn[j] = t + nw[j];
         }
+        if (d->seq)
+            for (long j = 0; j < n; j++) d->seq[d->seq_stride * i + j] = hn[j];
     }
 }
 
@@ -212,8 +214,8 @@ void step_close(const Decoder *d, long t) {
 """
 
 _FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
-_BUFFERS = ("h", "hn", "p1", "p2", "oxy", "z", "out", "feats", "earg", "ev", "targ", "tv", "gi", "gh", "nw", "raw",
-            "root", "mu", "ch", "co", "sh", "sn", "e")
+_BUFFERS = ("h", "hn", "seq", "p1", "p2", "oxy", "z", "out", "feats", "earg", "ev", "targ", "tv", "gi", "gh", "nw",
+            "raw", "root", "mu", "ch", "co", "sh", "sn", "e")
 _CONSTANTS = ("dt", "width", "landmark_x", "half", "spacing", "ps", "vs", "cs", "ds", "ms", "gain")
 
 
@@ -221,7 +223,7 @@ class _Decoder(ctypes.Structure):
     """The C ``Decoder``: sizes, constants (float32, as torch rounds a Python float for a float32 tensor),
     ``s0`` and the buffer addresses."""
 
-    _fields_ = ([(name, ctypes.c_long) for name in ("r", "steps", "hidden", "landmarks")]
+    _fields_ = ([(name, ctypes.c_long) for name in ("r", "steps", "hidden", "landmarks", "seq_stride")]
                 + [(name, ctypes.c_float) for name in _CONSTANTS] + [("s0", ctypes.c_float * 4)]
                 + [(name, ctypes.c_void_p) for name in _BUFFERS])
 
@@ -240,7 +242,7 @@ def _library() -> Optional[ctypes.CDLL]:
         return None
     compiler = os.environ.get("CC", "cc")
     key = hashlib.sha256("\n".join([_SOURCE, compiler, *_FLAGS]).encode()).hexdigest()[:16]
-    path = _cache_dir() / f"r2p2_decoder_{key}.so"
+    path = _cache_dir() / f"capo_native_{key}.so"
     try:
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -251,18 +253,17 @@ def _library() -> Optional[ctypes.CDLL]:
                                capture_output=True, timeout=120)
                 os.replace(lib, path)  # atomic: a concurrent worker never loads a half-written file
         library = ctypes.CDLL(str(path))
-    except (OSError, subprocess.SubprocessError) as err:
-        log.debug("native R2P2 decoder unavailable (%s); the TorchScript decoder runs", err)
+        for name in _KERNELS:
+            getattr(library, name).argtypes, getattr(library, name).restype = [ctypes.c_void_p], None
+        library.step_close.argtypes, library.step_close.restype = [ctypes.c_void_p, ctypes.c_long], None
+    except (OSError, subprocess.SubprocessError, AttributeError) as err:
+        log.debug("compiled sampling kernels unavailable (%s); the predictors keep their torch path", err)
         return None
-    for name in _KERNELS:
-        getattr(library, name).argtypes = [ctypes.c_void_p]
-        getattr(library, name).restype = None
-    library.step_close.argtypes, library.step_close.restype = [ctypes.c_void_p, ctypes.c_long], None
     return library
 
 
 def available() -> bool:
-    """Whether the compiled decoder can run here."""
+    """Whether the compiled kernels can run here."""
     return _library() is not None
 
 
@@ -278,36 +279,50 @@ def _gru_cell(lib: ctypes.CDLL, d: int, h: Tensor, b_hh: Tensor, w_hh_t: Tensor,
     lib.hidden_close(d)
 
 
-def gru_sequence(inputs: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, h0: Tensor | None = None,
-                 outputs: bool = True) -> Tensor:
-    """A one-layer ``nn.GRU(batch_first=True)`` on inputs [M, P, F] from ``h0`` [M, H] (None: zeros).
+def input_projection(inputs: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """torch.gru's input projection of every step at once: time-major inputs [P, M, F] -> [P, M, 3H].
 
-    Returns its output [M, P, H] (``outputs``; laid out as torch.gru's, a view of a [P, M, H] array) or
-    its last state [M, H]. The same numbers as ``torch.gru``: its input projection (``F.linear`` of the
-    time-major view, one product for all steps), then per step the product of the state and the cell, as
-    in ``gru_cell``. Raises ``RuntimeError`` when :func:`available` is false.
+    ``torch.gru`` applies ``F.linear`` to its time-major view of batch-first inputs, which folds the
+    steps into one matrix product and adds the bias after it; for any layout of ``inputs`` this is
+    that product and that addition.
+    """
+    p, m, f = inputs.shape
+    return torch.mm(inputs.contiguous().view(p * m, f), weight.t()).add_(bias).view(p, m, weight.shape[0])
+
+
+def gru_sequence(inputs: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, h0: Tensor | None = None,
+                 outputs: bool = True, time_major: bool = False) -> Tensor:
+    """A one-layer ``nn.GRU(batch_first=True)`` on inputs [M, P, F] (``time_major``: [P, M, F]) from ``h0``
+    [M, H] (None: zeros).
+
+    Returns its output [M, P, H] (``outputs``), contiguous, or its last state [M, H], with the numbers of
+    ``torch.gru``: its input projection (:func:`input_projection`), then per step the product of the state
+    and the cell, as in ``gru_cell``. torch's output is a transposed view of a time-major array, which
+    ``F.linear`` copies into this layout, multiplies and then adds its bias to: ``torch.mm`` on this
+    output and ``add_`` of the bias give those numbers. Raises ``RuntimeError`` when :func:`available`
+    is false.
     """
     lib = _library()
     if lib is None:
-        raise RuntimeError("the native R2P2 decoder is not available (no C compiler, or CAPO_NATIVE=0)")
-    m, steps, hidden = inputs.shape[0], inputs.shape[1], w_hh.shape[1]
-    h = torch.zeros(m, hidden) if h0 is None else h0.contiguous()
-    seq = torch.empty(steps, m, hidden) if outputs else None
+        raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
+    x = inputs if time_major else inputs.transpose(0, 1)
+    steps, m, hidden = x.shape[0], x.shape[1], w_hh.shape[1]
+    h = torch.zeros(m, hidden) if h0 is None else h0.clone(memory_format=torch.contiguous_format)
+    seq = torch.empty(m, steps, hidden) if outputs else None
     if m == 0 or steps == 0:
-        return seq.transpose(0, 1) if seq is not None else h
-    gi = torch.nn.functional.linear(inputs.transpose(0, 1), w_ih, b_ih).contiguous()  # [P, M, 3H]
+        return seq if seq is not None else h
+    gi = input_projection(x, w_ih, b_ih)
     gh, nw = torch.empty(m, 3 * hidden), torch.empty(m, hidden)
     gates = gh[:, :2 * hidden]
-    if seq is None:
-        h = h.clone()  # the state is updated in place
-    state = _Decoder(r=m, hidden=hidden, gh=gh.data_ptr(), nw=nw.data_ptr())
+    state = _Decoder(r=m, hidden=hidden, h=h.data_ptr(), hn=h.data_ptr(), gh=gh.data_ptr(), nw=nw.data_ptr(),
+                     seq_stride=steps * hidden)
     d, w_hh_t = ctypes.addressof(state), w_hh.t()
     for t in range(steps):
-        nxt = h if seq is None else seq[t]
-        state.gi, state.h, state.hn = gi[t].data_ptr(), h.data_ptr(), nxt.data_ptr()
-        _gru_cell(lib, d, h, b_hh, w_hh_t, gh, gates, nw)
-        h = nxt
-    return seq.transpose(0, 1) if seq is not None else h
+        state.gi = gi[t].data_ptr()
+        if seq is not None:
+            state.seq = seq[:, t].data_ptr()
+        _gru_cell(lib, d, h, b_hh, w_hh_t, gh, gates, nw)  # the state in place: the cell is elementwise
+    return seq if seq is not None else h
 
 
 def decode_steps_native(h: Tensor, prev2: Tensor, prev1: Tensor, origin: Tensor, z: Tensor, w_ih: Tensor,
@@ -323,7 +338,7 @@ def decode_steps_native(h: Tensor, prev2: Tensor, prev1: Tensor, origin: Tensor,
     """
     lib = _library()
     if lib is None:
-        raise RuntimeError("the native R2P2 decoder is not available (no C compiler, or CAPO_NATIVE=0)")
+        raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
     tensors = (h, prev2, prev1, origin, z, w_ih, w_hh, b_ih, b_hh, head_w, head_b, s0)
     if any(x.dtype != torch.float32 for x in tensors) or (torch.is_grad_enabled() and
                                                           any(x.requires_grad for x in tensors)):
@@ -348,7 +363,7 @@ def decode_steps_native(h: Tensor, prev2: Tensor, prev1: Tensor, origin: Tensor,
                      landmark_x=landmark_x, half=0.5 * spacing, spacing=spacing, ps=position_scale,
                      vs=velocity_scale, cs=curb_scale, ds=door_scale, ms=mean_scale, gain=log_scale_gain,
                      s0=(ctypes.c_float * 4)(*s0.reshape(4).tolist()),
-                     **{name: buffers[name].data_ptr() for name in _BUFFERS})
+                     **{name: buffers[name].data_ptr() for name in _BUFFERS if name in buffers})
     d = ctypes.addressof(state)
     b = buffers
     feats, earg, ev, targ, tv, gi, gh, nw, raw = (b[k] for k in ("feats", "earg", "ev", "targ", "tv", "gi", "gh",

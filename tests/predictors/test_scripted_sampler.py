@@ -66,6 +66,7 @@ def test_closed_loop_rows_are_bit_identical_with_the_scripted_decoder(planner: s
     torch.set_num_threads(1)
     cfg = scenario_config("jaywalk", "test")
     model = load_predictor(CHECKPOINT, scenario=cfg)
+    model.fast_sampling = False  # the decoders compared here, not the compiled kernels (test_native_kernels.py)
     seeds = episode_seeds(5, 10)
     model.scripted = False
     eager = run_episodes(cfg, make_planner(planner), model, seeds, 1)
