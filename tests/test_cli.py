@@ -75,7 +75,8 @@ def test_collect(tmp_path, capsys):
     assert "frames" in capsys.readouterr().out
 
 
-def test_train_then_eval_checkpoint(tmp_path, capsys):
+def test_train_then_eval_checkpoint(smoke_store, tmp_path, capsys):
+    reuse_caches(smoke_store, tmp_path)  # the smoke preset's expert data: training starts at once
     assert main(["train", "--planner", "idm", "--objective", "nll", "--seed", "0", "--preset", "smoke",
                  "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from scenes import SCENARIO, P, T, make_batch
+from stores import reuse_caches
 
 from capo.data import FrameDataset
 from capo.grid import cell_configs, load_grid_config
@@ -138,8 +139,9 @@ def _scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-def test_tensorboard_scalars_of_capo_train_and_of_a_grid_cell(tmp_path, capsys):
+def test_tensorboard_scalars_of_capo_train_and_of_a_grid_cell(smoke_store, tmp_path, capsys):
     pytest.importorskip("tensorboard")
+    reuse_caches(smoke_store, tmp_path)  # the smoke preset's expert data: both trainings start at once
     from capo.cli import main
     from capo.grid.cells import run_cell, tensorboard_run
 
