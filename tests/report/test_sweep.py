@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 import pytest
+from stores import reuse_caches
 
 import capo.train
 from capo.cli import main
@@ -36,9 +37,10 @@ def _base(max_frames: int) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def stores(tmp_path_factory):
+def stores(tmp_path_factory, smoke_store):
     root = tmp_path_factory.mktemp("sweep")
     full, small = root / "full", root / "small"
+    reuse_caches(smoke_store, full)  # seed 0's expert data (the smoke grid's); the sweep grid collects seed 1
     calls: list[dict] = []  # one per capo.train.train call: its config and the frames it split
     real_train, real_split = capo.train.train, FrameDataset.split
 
