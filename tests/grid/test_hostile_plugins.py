@@ -13,7 +13,10 @@ import pytest
 from capo.store import ResultStore
 
 # Baseline cells only: the honest cell (idm's) is one test episode, well inside the time limit even on a
-# loaded machine; the hostile planners' third plan call falls in their first test episode.
+# loaded machine (its eval stage: 1.3 s on a local worker, 3.2 s on Ray, at a load average of 5 to 7 on
+# 2 cores); the hostile planners' third plan call falls in their first test episode, so the sleeper's cell
+# takes the whole limit.
+LIMIT_S = 8
 GRID = ['planners=["idm", "hostile_sleeper", "hostile_killer"]', "objectives=[]",
         'baselines=["constant_velocity"]', "eval.episodes=1", "diagnose.frames=0"]
 
@@ -33,7 +36,7 @@ def _runs(out: Path) -> dict[str, dict]:
 def test_hung_and_dying_plugins_fail_their_cells_only(hostile_env, tmp_path, executor):
     if executor == "ray":
         pytest.importorskip("ray")
-    first = _grid(hostile_env, tmp_path, executor, *GRID, "cell_timeout_s=12")
+    first = _grid(hostile_env, tmp_path, executor, *GRID, f"cell_timeout_s={LIMIT_S}")
     assert first.returncode == 1, first.stdout + first.stderr
     assert "3 cells: 0 already done, 3 run, 2 failed" in first.stdout
     runs = _runs(tmp_path)
@@ -42,7 +45,7 @@ def test_hung_and_dying_plugins_fail_their_cells_only(hostile_env, tmp_path, exe
     assert sleeper["status"] == killer["status"] == "failed"
     assert sleeper["error"].splitlines()[-1] == (
         "the eval stage of planner 'hostile_sleeper', predictor 'constant_velocity', scenario 'jaywalk' ran past "
-        "the grid's time limit of 12 s (cell_timeout_s); its worker process was killed")
+        f"the grid's time limit of {LIMIT_S} s (cell_timeout_s); its worker process was killed")
     last = killer["error"].splitlines()[-1]
     assert last.startswith("the eval stage of planner 'hostile_killer', predictor 'constant_velocity', "
                            "scenario 'jaywalk' lost its"), last
