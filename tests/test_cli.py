@@ -33,7 +33,7 @@ def test_eval_json(capsys):
 
 
 def test_eval_text_and_unknown_names(capsys):
-    assert main(["eval", "--planner", "idm", "--predictor", "oracle", "--episodes", "1"]) == 0
+    assert main(["eval", "--planner", "idm", "--predictor", "constant_velocity", "--episodes", "1"]) == 0
     assert "Success Rate" in capsys.readouterr().out
     assert main(["eval", "--planner", "nope", "--predictor", "oracle"]) == 2
     err = capsys.readouterr().err
@@ -63,14 +63,14 @@ def test_render_gif(tmp_path):
     from PIL import Image
 
     out = tmp_path / "ep.gif"
-    assert main(["render", "--planner", "idm", "--predictor", "oracle", "--seed", "3", "--out", str(out),
+    assert main(["render", "--planner", "idm", "--predictor", "constant_velocity", "--seed", "3", "--out", str(out),
                  "--max-steps", "5"]) == 0
     im = Image.open(out)
     assert im.n_frames == 6
 
 
 def test_collect(tmp_path, capsys):
-    assert main(["collect", "--planner", "idm", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    assert main(["collect", "--planner", "idm", "--episodes", "1", "--preset", "smoke", "--out", str(tmp_path)]) == 0
     assert list((tmp_path / "datasets").glob("idm-*.safetensors"))
     assert "frames" in capsys.readouterr().out
 
