@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from stores import reuse_caches
 
 from capo.grid import ConfigError, cell_configs, load_grid_config, preset_names, run_grid
 from capo.store import ResultStore
@@ -95,8 +96,9 @@ def reference(smoke_store) -> Path:
     return smoke_store.path
 
 
-def test_resume_after_sigkill_gives_exactly_the_uninterrupted_rows(reference, tmp_path):
-    out = tmp_path / "killed"
+def test_resume_after_sigkill_gives_exactly_the_uninterrupted_rows(smoke_store, reference, tmp_path):
+    # Killed between cells: the expert data is the smoke store's (the executor tests below collect their own).
+    out = reuse_caches(smoke_store, tmp_path / "killed")
     cmd = [sys.executable, "-m", "capo.cli", "grid", "--preset", "smoke", "--out", str(out), "--workers", "1",
            "--quiet", *SMOKE]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
