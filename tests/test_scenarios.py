@@ -80,7 +80,8 @@ def test_third_party_scenario_in_eval_and_grid(crossing_plugin, tmp_path):
     # The oracle foresees the crossing and stops for it.
     assert results["oracle"]["collisions"] == 0 and results["oracle"]["episodes"] == 4
     grid = _capo("grid", "--preset", "smoke", "--out", str(tmp_path), "--workers", "1", "--quiet",
-                 f"scenario={crossing_plugin}", "eval.episodes=2", "collect.episodes=2", "collect.frame_stride=5")
+                 f"scenario={crossing_plugin}", "eval.episodes=2", "collect.episodes=2", "collect.frame_stride=5",
+                 "diagnose.frames=4", "diagnose.batch_episodes=1")  # every stage, each at a small budget
     assert grid.returncode == 0, grid.stdout + grid.stderr
     table = json.loads((tmp_path / "table.json").read_text())
     assert set(table["tables"]["idm"]) == {"nll", "cf_max", "constant_velocity"}
