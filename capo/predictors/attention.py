@@ -108,12 +108,10 @@ class MixtureDecoder(nn.Module):
             prior_rows = prior
         tau = torch.linspace(0.0, 1.0, self.horizon, dtype=ctx.dtype)
         h0 = torch.tanh(self.init(ctx))
-        if native_gru:  # the GRU's inputs built time-major [T, M', C + 1], as torch.gru lays them out
+        if native_gru:  # inputs [ctx, tau_t]: the context's share of the input projection once per row
             g, rows = self.gru, ctx.shape[0]
-            inputs = torch.cat([ctx[None].expand(self.horizon, -1, -1), tau[:, None, None].expand(-1, rows, 1)],
-                               dim=-1)
-            out = native.gru_sequence(inputs, g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0, h0=h0,
-                                      time_major=True)  # [M', T, H]
+            out = native.gru_context_sequence(ctx, tau[:, None], g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0,
+                                              g.bias_hh_l0, h0=h0)  # [M', T, H]
             raw = torch.mm(out.flatten(0, 1), self.out.weight.t()).add_(self.out.bias)  # self.out's numbers
             raw = raw.view(rows, self.horizon, self.out.out_features)
         else:
@@ -248,10 +246,11 @@ class AttentionPredictor(Predictor):
                                   native_gru=valid is not None and self._fast())
 
     def _fast(self) -> bool:
-        """Whether the GRUs of the sampling path run through the compiled kernels (``fast_sampling``,
-        autograd off, float32 weights, a C compiler)."""
-        return (self.fast_sampling and not torch.is_grad_enabled()
-                and self.relative.weight.dtype == torch.float32 and native.available())
+        """Whether the GRUs of the sampling path run through the compiled kernels: ``fast_sampling``,
+        autograd off, float32 weights, one torch thread (a grid worker's; the kernels equal torch's
+        there) and a C compiler."""
+        return (self.fast_sampling and not torch.is_grad_enabled() and self.relative.weight.dtype == torch.float32
+                and torch.get_num_threads() == 1 and native.available())
 
     def forward(self, batch: SceneBatch) -> AttentionOutput:
         c, dtype = self.config, self.relative.weight.dtype

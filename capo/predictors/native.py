@@ -16,6 +16,10 @@ the same numbers, bit for bit, with few calls:
   the same operations on the same operands in the same order, compiled without contraction into
   fused multiply-adds (``-ffp-contract=off``) and without ``-ffast-math``.
 
+The equality holds on one torch thread, as grid workers run (``capo.grid.cells.CELL_THREADS``): with
+more, torch's kernels split their work between threads where the two paths' tensors differ in shape,
+and may round differently; the predictors take these kernels on one thread only.
+
 The library is compiled once per source text with the system C compiler (``$CC``, else ``cc``)
 into ``$CAPO_CACHE`` (default ``~/.cache/capo``); without a working compiler, or with
 ``CAPO_NATIVE=0``, :func:`available` is false and the predictors keep their torch path.
@@ -32,7 +36,7 @@ import os
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor
@@ -211,9 +215,53 @@ void step_close(const Decoder *d, long t) {
         if (t + 1 < d->steps) features_open_row(d, i);
     }
 }
+
+/* The matrix product of MKL's sgemm for 4 or more rows (checked by chain_matches_torch): each entry
+   the chain acc = fma(a[q], w[q], acc) over q = 0..k-1 from acc = 0. acc [m, n] = a [m, k] (rows lda
+   apart) times wt [k, n]. Each acc[j] is updated in q order, so vectorising over j keeps the chain. */
+#if defined(__x86_64__) && defined(__GNUC__)
+__attribute__((target_clones("fma", "default")))
+#endif
+void chain_product(long m, long k, long n, const float *a, long lda, const float *wt, float *acc) {
+    enum { BLOCK = 64 };  /* columns kept in registers over the whole chain */
+    for (long i = 0; i < m; i++) {
+        const float *ai = a + lda * i;
+        for (long j0 = 0; j0 < n; j0 += BLOCK) {
+            float t[BLOCK];
+            long width = n - j0 < BLOCK ? n - j0 : BLOCK;
+            for (long j = 0; j < BLOCK; j++) t[j] = 0.0f;
+            if (width == BLOCK) {
+                for (long q = 0; q < k; q++)
+                    for (long j = 0; j < BLOCK; j++) t[j] = fmaf(ai[q], wt[n * q + j0 + j], t[j]);
+            } else {
+                for (long q = 0; q < k; q++)
+                    for (long j = 0; j < width; j++) t[j] = fmaf(ai[q], wt[n * q + j0 + j], t[j]);
+            }
+            for (long j = 0; j < width; j++) acc[n * i + j0 + j] = t[j];
+        }
+    }
+}
+
+/* gi [m, n] = the chain of acc [m, n] continued over the inputs x [e] (the same for every row) with
+   the weight rows wt [e, n], then + bias [n]: the rest of a product whose first k inputs are acc's,
+   then F.linear's bias, added after the product. */
+#if defined(__x86_64__) && defined(__GNUC__)
+__attribute__((target_clones("fma", "default")))
+#endif
+void chain_finish(long m, long n, long e, const float *x, const float *wt, const float *acc, const float *bias,
+                  float *gi) {
+    for (long i = 0; i < m; i++) {
+        const float *restrict src = acc + n * i;
+        float *restrict dst = gi + n * i;
+        for (long j = 0; j < n; j++) dst[j] = src[j];
+        for (long q = 0; q < e; q++)
+            for (long j = 0; j < n; j++) dst[j] = fmaf(x[q], wt[n * q + j], dst[j]);
+        for (long j = 0; j < n; j++) dst[j] = dst[j] + bias[j];
+    }
+}
 """
 
-_FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
+_FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off", "-fno-math-errno")
 _BUFFERS = ("h", "hn", "seq", "p1", "p2", "oxy", "z", "out", "feats", "earg", "ev", "targ", "tv", "gi", "gh", "nw",
             "raw", "root", "mu", "ch", "co", "sh", "sn", "e")
 _CONSTANTS = ("dt", "width", "landmark_x", "half", "spacing", "ps", "vs", "cs", "ds", "ms", "gain")
@@ -256,6 +304,9 @@ def _library() -> Optional[ctypes.CDLL]:
         for name in _KERNELS:
             getattr(library, name).argtypes, getattr(library, name).restype = [ctypes.c_void_p], None
         library.step_close.argtypes, library.step_close.restype = [ctypes.c_void_p, ctypes.c_long], None
+        library.chain_product.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 2
+        library.chain_finish.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 5
+        library.chain_product.restype = library.chain_finish.restype = None
     except (OSError, subprocess.SubprocessError, AttributeError) as err:
         log.debug("compiled sampling kernels unavailable (%s); the predictors keep their torch path", err)
         return None
@@ -302,23 +353,92 @@ def gru_sequence(inputs: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh:
     output and ``add_`` of the bias give those numbers. Raises ``RuntimeError`` when :func:`available`
     is false.
     """
+    x = inputs if time_major else inputs.transpose(0, 1)
+    gi = input_projection(x, w_ih, b_ih) if x.shape[0] and x.shape[1] else None
+    return _gru_steps(x.shape[1], x.shape[0], w_hh, b_hh, h0, outputs, lambda t: gi[t])  # type: ignore[index]
+
+
+def gru_context_sequence(context: Tensor, step_inputs: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor,
+                         b_hh: Tensor, h0: Tensor | None = None) -> Tensor:
+    """:func:`gru_sequence` of the inputs ``[context_m, step_inputs_t]``: context [M, C] the same at every
+    step, step_inputs [P, E] the same for every row -> output [M, P, H].
+
+    torch.gru's input projection multiplies all P x M input rows; on one thread its sgemm (4 rows or
+    more) sums each entry as one chain of fused multiply-adds in input order, so the chain over the
+    context is computed once per row and continued over each step's inputs: the same numbers, P times
+    fewer products. Where the chain is not torch's product (:func:`chain_matches_torch`), on more than
+    one thread (sgemm splits the rows between threads, and a share of fewer than 4 rows takes another
+    kernel) or with fewer than 4 rows, the inputs are built and projected as torch does.
+    """
     lib = _library()
     if lib is None:
         raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
-    x = inputs if time_major else inputs.transpose(0, 1)
-    steps, m, hidden = x.shape[0], x.shape[1], w_hh.shape[1]
+    (m, c), (steps, e) = context.shape, step_inputs.shape
+    if not (steps * m >= 4 and torch.get_num_threads() == 1 and chain_matches_torch()):
+        inputs = torch.cat([context[None].expand(steps, -1, -1), step_inputs[:, None].expand(-1, m, -1)], dim=-1)
+        return gru_sequence(inputs, w_ih, w_hh, b_ih, b_hh, h0=h0, time_major=True)
+    n = w_ih.shape[0]
+    wt = w_ih.t().contiguous()  # [C + E, 3H]
+    ctx = context.contiguous()
+    x = step_inputs.contiguous()
+    acc, gi, bias = torch.empty(m, n), torch.empty(m, n), b_ih.contiguous()
+    lib.chain_product(m, c, n, ctx.data_ptr(), c, wt.data_ptr(), acc.data_ptr())
+    tail = wt[c:]
+
+    def project(t: int) -> Tensor:
+        lib.chain_finish(m, n, e, x[t].data_ptr(), tail.data_ptr(), acc.data_ptr(), bias.data_ptr(), gi.data_ptr())
+        return gi
+
+    return _gru_steps(m, steps, w_hh, b_hh, h0, True, project)
+
+
+@functools.cache
+def chain_matches_torch() -> bool:
+    """Whether torch's one-thread float32 matrix product of 4 or more rows is the fused multiply-add chain
+    of ``chain_product`` here (MKL's sgemm on x86 is); checked once, on one thread, on random products
+    of several shapes."""
+    lib = _library()
+    if lib is None:
+        return False
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _chain_probe(lib)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _chain_probe(lib: ctypes.CDLL) -> bool:
+    g = torch.Generator().manual_seed(20261217)
+    for rows, k, n in ((4, 65, 192), (7, 10, 192), (30, 65, 192), (97, 64, 192), (1500, 65, 192)):
+        a, w = torch.randn(rows, k, generator=g), torch.randn(n, k, generator=g)
+        got, wt = torch.empty(rows, n), w.t().contiguous()
+        lib.chain_product(rows, k, n, a.data_ptr(), k, wt.data_ptr(), got.data_ptr())
+        if not torch.equal(got, torch.mm(a, w.t())):
+            log.debug("torch's matrix product is not a fused multiply-add chain here: context GRUs project every row")
+            return False
+    return True
+
+
+def _gru_steps(m: int, steps: int, w_hh: Tensor, b_hh: Tensor, h0: Tensor | None, outputs: bool,
+               projection: Callable[[int], Tensor]) -> Tensor:
+    """The GRU's steps given ``projection(t)``, step t's input gates [M, 3H] (contiguous): the output
+    [M, P, H] (``outputs``) or the last state [M, H]."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
+    hidden = w_hh.shape[1]
     h = torch.zeros(m, hidden) if h0 is None else h0.clone(memory_format=torch.contiguous_format)
     seq = torch.empty(m, steps, hidden) if outputs else None
     if m == 0 or steps == 0:
         return seq if seq is not None else h
-    gi = input_projection(x, w_ih, b_ih)
     gh, nw = torch.empty(m, 3 * hidden), torch.empty(m, hidden)
     gates = gh[:, :2 * hidden]
     state = _Decoder(r=m, hidden=hidden, h=h.data_ptr(), hn=h.data_ptr(), gh=gh.data_ptr(), nw=nw.data_ptr(),
                      seq_stride=steps * hidden)
     d, w_hh_t = ctypes.addressof(state), w_hh.t()
     for t in range(steps):
-        state.gi = gi[t].data_ptr()
+        state.gi = projection(t).data_ptr()
         if seq is not None:
             state.seq = seq[:, t].data_ptr()
         _gru_cell(lib, d, h, b_hh, w_hh_t, gh, gates, nw)  # the state in place: the cell is elementwise

@@ -311,9 +311,10 @@ class R2P2Predictor(Predictor):
                              position_scale=c.position_scale, velocity_scale=c.velocity_scale)
 
     def _fast(self) -> bool:
-        """Whether the compiled kernels run (``fast_sampling``, autograd off, float32 weights, a C compiler)."""
+        """Whether the compiled kernels run: ``fast_sampling``, autograd off, float32 weights, one torch
+        thread (a grid worker's; the kernels equal torch's there) and a C compiler."""
         return (self.fast_sampling and not torch.is_grad_enabled() and self.head.weight.dtype == torch.float32
-                and native.available())
+                and torch.get_num_threads() == 1 and native.available())
 
     def _encode(self, batch: SceneBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Valid agents only: -> (index [V] into the flattened B*N, h0 [1, V, H], S_-1 relative [V, 2],

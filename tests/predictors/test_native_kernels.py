@@ -10,6 +10,7 @@ vectorised body and the scalar tail of torch's kernels.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,15 @@ from capo.scenarios import scenario_config
 ROOT = Path(__file__).resolve().parents[2]
 CHECKPOINTS = ROOT / "results" / "paper" / "checkpoints"
 needs_compiler = pytest.mark.skipif(not native.available(), reason="no C compiler: the reference path runs")
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """One torch thread, as in a grid worker (the kernels equal torch's there)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def closed_loop_batches(episodes: int, steps: int, every: int = 15) -> list[SceneBatch]:
@@ -68,7 +78,8 @@ def _decoder_inputs(rows: int, seed: int, head: str) -> list[torch.Tensor]:
 @pytest.mark.parametrize("rows", [1, 2, 15, 16, 17, 33, 313])
 @pytest.mark.parametrize("head", ["random", "zero", "checkpoint"])
 @pytest.mark.parametrize("landmark_spacing", [None, 12.0])
-def test_native_decoder_equals_the_scripted_decoder(rows: int, head: str, landmark_spacing: float | None) -> None:
+def test_native_decoder_equals_the_scripted_decoder(rows: int, head: str, landmark_spacing: float | None,
+                                                    one_thread: None) -> None:
     tensors = _decoder_inputs(rows, seed=rows, head=head)
     numbers = (0.1, -3.5, 7.0, 2.0, landmark_spacing, 5.0, 2.0, 0.01, 5.0)
     with torch.no_grad():
@@ -89,7 +100,7 @@ def test_native_decoder_takes_no_rows() -> None:
 
 @needs_compiler
 @pytest.mark.parametrize("rows,steps,features", [(1, 10, 10), (2, 1, 10), (17, 10, 10), (300, 30, 65), (7, 30, 65)])
-def test_gru_sequence_equals_torch_gru(rows: int, steps: int, features: int) -> None:
+def test_gru_sequence_equals_torch_gru(rows: int, steps: int, features: int, one_thread: None) -> None:
     g = torch.Generator().manual_seed(rows + steps)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(rows)
@@ -112,6 +123,55 @@ def test_gru_sequence_equals_torch_gru(rows: int, steps: int, features: int) -> 
         assert torch.equal(got, want)
 
 
+@needs_compiler
+@pytest.mark.parametrize("rows", [1, 2, 4, 50, 313])
+@pytest.mark.parametrize("chain", [True, False])
+def test_context_gru_equals_torch_gru_on_the_built_inputs(rows: int, chain: bool, monkeypatch: pytest.MonkeyPatch,
+                                                           one_thread: None) -> None:
+    """The attention decoder's GRU: inputs [context, tau_t], the context's product computed once per row
+    (``chain``) or the inputs built and projected whole (where torch's product is not that chain)."""
+    if not chain:
+        monkeypatch.setattr(native, "chain_matches_torch", lambda: False)
+    g = torch.Generator().manual_seed(rows)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(rows)
+        gru = torch.nn.GRU(65, 64, batch_first=True)
+    ctx, h0 = torch.randn(rows, 64, generator=g), 0.5 * torch.randn(rows, 64, generator=g)
+    tau = torch.linspace(0.0, 1.0, 30)
+    inputs = torch.cat([ctx[:, None].expand(-1, 30, -1), tau[None, :, None].expand(rows, -1, 1)], dim=-1)
+    with torch.no_grad():
+        want, _ = gru(inputs, h0[None])
+        got = native.gru_context_sequence(ctx, tau[:, None], gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0,
+                                          gru.bias_hh_l0, h0=h0)
+    assert torch.equal(got, want)
+
+
+@needs_compiler
+def test_the_chain_check_holds_where_it_says_so(one_thread: None) -> None:
+    """Where chain_matches_torch is true, torch's one-thread product of 4 or more rows is chain_product's."""
+    if not native.chain_matches_torch():
+        pytest.skip("torch's matrix product is not a fused multiply-add chain here")
+    lib, g = native._library(), torch.Generator().manual_seed(5)
+    for rows, k in ((4, 10), (5, 64), (31, 65), (600, 64)):
+        a, w = torch.randn(rows, k, generator=g), torch.randn(192, k, generator=g)
+        got, wt = torch.empty(rows, 192), w.t().contiguous()  # wt held: the kernel reads its memory
+        lib.chain_product(rows, k, 192, a.data_ptr(), k, wt.data_ptr(), got.data_ptr())
+        assert torch.equal(got, torch.mm(a, w.t()))
+
+
+def test_more_than_one_thread_keeps_the_torch_path() -> None:
+    model = load_predictor(next(CHECKPOINTS.glob("idm-attention-s0-*.safetensors")))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with torch.no_grad():
+            assert not model._fast()
+            torch.set_num_threads(1)
+            assert model._fast() == native.available()
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("k", [1, 5])
 def test_noise_of_the_valid_agents_equals_the_whole_draw(k: int) -> None:
     for batch in closed_loop_batches(episodes=6, steps=3):
@@ -125,8 +185,7 @@ def test_noise_of_the_valid_agents_equals_the_whole_draw(k: int) -> None:
 
 @pytest.mark.parametrize("kind", ["nll", "attention"])
 @pytest.mark.parametrize("k", [1, 5])
-def test_fast_sampling_draws_the_reference_samples(kind: str, k: int) -> None:
-    torch.set_num_threads(1)
+def test_fast_sampling_draws_the_reference_samples(kind: str, k: int, one_thread: None) -> None:
     model = load_predictor(next(CHECKPOINTS.glob(f"idm-{kind}-s0-*.safetensors")), scenario=scenario_config("jaywalk",
                                                                                                            "test"))
     with torch.no_grad():
@@ -137,7 +196,8 @@ def test_fast_sampling_draws_the_reference_samples(kind: str, k: int) -> None:
             assert torch.equal(model.sample(batch, k), want)
 
 
-def test_without_the_compiled_kernels_fast_sampling_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_without_the_compiled_kernels_fast_sampling_falls_back(monkeypatch: pytest.MonkeyPatch,
+                                                                one_thread: None) -> None:
     model = load_predictor(next(CHECKPOINTS.glob("idm-nll-s0-*.safetensors")))
     batch = closed_loop_batches(episodes=4, steps=1)[0]
     with torch.no_grad():
