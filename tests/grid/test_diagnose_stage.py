@@ -124,7 +124,7 @@ def test_an_old_store_opens_and_gets_only_the_missing_diagnostics(grid, tmp_path
     for h, d in same.items():
         assert d["metrics"]["ade"] == pytest.approx(ref[h]["metrics"]["ade"])
     monkeypatch.setattr(driver, "diagnose_cell_task", real)
-    second = run_grid(load_grid_config("smoke"), out, progress=False)  # only the failed one again
+    second = run_grid(load_grid_config("smoke"), out, workers=0, progress=False)  # only the failed one again
     assert second.diagnosed == 1 and not second.diagnose_failed
     # Other settings: every cell is diagnosed again (the frames are new).
     with ResultStore(out / "results.sqlite") as store:
