@@ -133,17 +133,18 @@ class MixtureDecoder(nn.Module):
         return MixtureSameFamily(Categorical(logits=logits.unflatten(0, lead)), comp)
 
 
-def rsample_mixture(dist: MixtureSameFamily, k: int, batch: SceneBatch | None = None) -> Tensor:
+def rsample_mixture(dist: MixtureSameFamily, k: int, batch: SceneBatch | None = None, fast: bool = False) -> Tensor:
     """K samples, reparameterised within the drawn component: batch [...] -> [..., K, T, 2].
 
     With a closed-loop ``batch`` (``noise_seed`` set) and an agent distribution of batch
     shape [B, N], the component (inverse CDF of a uniform) and the Gaussian noise are common
-    random numbers keyed by (episode, step, agent slot); otherwise torch's RNG.
+    random numbers keyed by (episode, step, agent slot); otherwise torch's RNG. ``fast``: their
+    hash compiled (:func:`capo.predictors.base.standard_normal`; the same numbers).
     """
     keyed = batch is not None and batch.noise_seed is not None and dist.batch_shape == batch.mask.shape
     if keyed:
         cdf = dist.mixture_distribution.probs.cumsum(-1)  # [B, N, M]
-        u = sample_uniform(batch, k).to(cdf.dtype)  # [B, N, K]
+        u = sample_uniform(batch, k, fast=fast).to(cdf.dtype)  # [B, N, K]
         idx = (u[..., None] > cdf[..., None, :]).sum(-1).clamp(max=cdf.shape[-1] - 1)
     else:
         idx = dist.mixture_distribution.sample((k,)).movedim(0, -1)  # [..., K]
@@ -152,7 +153,7 @@ def rsample_mixture(dist: MixtureSameFamily, k: int, batch: SceneBatch | None = 
     loc = normal.loc.gather(-3, gather)
     scale = normal.scale.gather(-3, gather)
     if keyed:
-        return loc + scale * standard_normal(batch, k, loc.shape[-2], loc.dtype)
+        return loc + scale * standard_normal(batch, k, loc.shape[-2], loc.dtype, fast=fast)
     return loc + scale * torch.randn_like(loc)
 
 
@@ -309,7 +310,8 @@ class AttentionPredictor(Predictor):
         Masked agents' samples are placeholders (unit-scale noise around 0); nothing reads them.
         """
         h_agent, vel, origin = self._agents(batch, valid_only=True)
-        return rsample_mixture(self._agent_dist(h_agent, vel, batch.mask), k, batch) + origin[:, :, None, None]
+        dist = self._agent_dist(h_agent, vel, batch.mask)
+        return rsample_mixture(dist, k, batch, fast=self._fast()) + origin[:, :, None, None]
 
     def sample_ego(self, batch: SceneBatch, k: int) -> Tensor:
         """-> [B, K, T, 2] absolute ego futures."""

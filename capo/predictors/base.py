@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -53,23 +54,21 @@ _PREDICTION_SALT = 0x5EED_CA90  # keeps prediction noise apart from the world's 
 _PREDICTION_STREAM = 1 << 20  # stream ids far from the world's (a handful of small integers)
 
 
-def standard_normal(batch: SceneBatch, k: int, horizon: int, dtype: torch.dtype = torch.float32) -> Tensor:
+def standard_normal(batch: SceneBatch, k: int, horizon: int, dtype: torch.dtype = torch.float32,
+                    fast: bool = False) -> Tensor:
     """Base noise ``[B, N, K, T, 2]`` for a predictor's samples.
 
     Common random numbers: when the batch carries ``noise_seed`` (closed-loop evaluation),
     every number is a counter-based hash of (episode seed, step, agent slot, sample, time,
     coordinate), so two cells on the same test episode draw the same noise and differ only
-    by their models. Otherwise (training) it comes from torch's global RNG.
+    by their models. Otherwise (training) it comes from torch's global RNG. ``fast``: the hash
+    through :func:`capo.predictors.native.counter_uniform` where it can run (the same numbers).
     """
     b, n = batch.mask.shape
     if batch.noise_seed is None:
         return torch.randn(b, n, k, horizon, 2, dtype=dtype)
-    from scenarios.noise import CounterNoise, box_muller
-
-    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
     shape = (n, k, horizon, 2)
-    z = box_muller(noise.uniform(_PREDICTION_STREAM, shape), noise.uniform(_PREDICTION_STREAM + 1, shape))
-    return z.to(dtype)
+    return _keyed_normal(batch, None, None, shape, fast).to(dtype).reshape(b, *shape)
 
 
 def standard_normal_rows(batch: SceneBatch, index: Tensor, k: int, horizon: int,
@@ -79,37 +78,58 @@ def standard_normal_rows(batch: SceneBatch, index: Tensor, k: int, horizon: int,
 
     Needs ``batch.noise_seed`` (the closed loop). Every number is its counter's hash, so only the counters
     change: slot ``s`` of episode ``e`` holds counters ``s * K * T * 2 ...`` of ``e``'s stream, as in the
-    ``[N, K, T, 2]`` block that :class:`scenarios.noise.CounterNoise` draws. ``log`` and ``cos`` of torch
-    round alike wherever an element lies in its tensor, and the rest is exact arithmetic.
+    ``[N, K, T, 2]`` block that :class:`scenarios.noise.CounterNoise` draws. ``log``, ``cos`` and ``sqrt`` of
+    torch round alike wherever an element lies in its tensor, and the rest is exact arithmetic. The hash
+    runs through :func:`capo.predictors.native.counter_uniform` where it can.
     """
     if batch.noise_seed is None:
         raise ValueError("standard_normal_rows needs batch.noise_seed (closed-loop noise)")
-    from scenarios.noise import _GOLDEN, _TWO53, CounterNoise, _shr, box_muller, splitmix64
-
     n = batch.mask.shape[1]
-    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
-    width = k * horizon * 2
     episode = torch.div(index, n, rounding_mode="floor")
-    counters = (index - episode * n)[:, None] * width + torch.arange(width, dtype=torch.int64)  # [V, K*T*2]
-
-    def uniform(stream: int) -> Tensor:  # CounterNoise.uniform at these counters (CounterNoise._bits)
-        base = splitmix64(noise.seed_keys ^ (noise.step * 1_000_003 + stream * 7_919 + 1))[episode]  # [V]
-        bits = _shr(splitmix64(base[:, None] + counters * _GOLDEN), 11).to(torch.float64)
-        return ((bits + 0.5) / _TWO53).to(torch.float32)
-
-    z = box_muller(uniform(_PREDICTION_STREAM), uniform(_PREDICTION_STREAM + 1))
+    z = _keyed_normal(batch, episode, index - episode * n, (k, horizon, 2), True)
     return z.to(dtype).reshape(-1, k, horizon, 2)
 
 
-def sample_uniform(batch: SceneBatch, k: int) -> Tensor:
-    """Uniforms ``[B, N, K]`` in (0, 1) (e.g. a mixture component per sample), keyed like :func:`standard_normal`."""
+def _keyed_normal(batch: SceneBatch, episode: Tensor | None, slot: Tensor | None, shape: tuple[int, ...],
+                  fast: bool) -> Tensor:
+    """Box-Muller of two keyed uniform streams: rows [episode] (None: every episode), slot ``s`` of a row at
+    counters ``s * prod(shape) ...`` -> [rows, prod(shape)]."""
+    from scenarios.noise import box_muller
+
+    u1 = _keyed_uniform(batch, _PREDICTION_STREAM, episode, slot, shape, fast)
+    u2 = _keyed_uniform(batch, _PREDICTION_STREAM + 1, episode, slot, shape, fast)
+    return box_muller(u1, u2)
+
+
+def _keyed_uniform(batch: SceneBatch, stream: int, episode: Tensor | None, slot: Tensor | None,
+                   shape: tuple[int, ...], fast: bool) -> Tensor:
+    """``CounterNoise(noise_seed ^ salt, step).uniform(stream, ...)`` at the counters of :func:`_keyed_normal`."""
+    from capo.predictors import native
+    from scenarios.noise import _GOLDEN, _TWO53, CounterNoise, _shr, splitmix64
+
+    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
+    width = math.prod(shape)
+    if episode is None and not (fast and native.available()):
+        return noise.uniform(stream, shape).reshape(-1, width)
+    # the key of each episode's stream, as CounterNoise._bits forms it
+    keys = splitmix64(noise.seed_keys ^ (noise.step * 1_000_003 + stream * 7_919 + 1))
+    if episode is not None:
+        keys = keys[episode]
+    start = torch.zeros_like(keys) if slot is None else slot.to(torch.int64) * width
+    if fast and native.available():
+        return native.counter_uniform(keys, start, width)
+    counters = start[:, None] + torch.arange(width, dtype=torch.int64)
+    bits = _shr(splitmix64(keys[:, None] + counters * _GOLDEN), 11).to(torch.float64)
+    return ((bits + 0.5) / _TWO53).to(torch.float32)
+
+
+def sample_uniform(batch: SceneBatch, k: int, fast: bool = False) -> Tensor:
+    """Uniforms ``[B, N, K]`` in (0, 1) (e.g. a mixture component per sample), keyed like :func:`standard_normal`
+    (``fast`` as there)."""
     b, n = batch.mask.shape
     if batch.noise_seed is None:
         return torch.rand(b, n, k).clamp_min(1e-7)
-    from scenarios.noise import CounterNoise
-
-    noise = CounterNoise(batch.noise_seed.to(torch.int64) ^ _PREDICTION_SALT, step=batch.noise_step)
-    return noise.uniform(_PREDICTION_STREAM + 2, (n, k))
+    return _keyed_uniform(batch, _PREDICTION_STREAM + 2, None, None, (n, k), fast).reshape(b, n, k)
 
 
 def check_futures(futures: Tensor, batch: SceneBatch) -> tuple[Tensor, Tensor]:

@@ -47,6 +47,7 @@ log = logging.getLogger("capo")
 # operation as decode_steps writes it (the comments name the torch expression).
 _SOURCE = r"""
 #include <math.h>
+#include <stdint.h>
 
 /* The decoder's state and buffers (float32, contiguous) and its constants; mirrored by _Decoder. */
 typedef struct {
@@ -259,6 +260,25 @@ void chain_finish(long m, long n, long e, const float *x, const float *wt, const
         for (long j = 0; j < n; j++) dst[j] = dst[j] + bias[j];
     }
 }
+
+/* scenarios.noise.splitmix64 on int64 bits: wrapping products, its two arithmetic shifts, one logical. */
+static inline uint64_t splitmix64(uint64_t x) {
+    uint64_t z = x + 0x9E3779B97F4A7C15ull;
+    z = (z ^ (uint64_t)((int64_t)z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (uint64_t)((int64_t)z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+/* CounterNoise.uniform at counters start[r] + c (c < width) of the stream keyed base[r]: the hash, its
+   top 53 bits as a double, + 0.5, / 2^53, rounded to float. */
+void counter_uniform(long rows, long width, const int64_t *base, const int64_t *start, float *out) {
+    for (long r = 0; r < rows; r++)
+        for (long c = 0; c < width; c++) {
+            uint64_t counter = (uint64_t)start[r] + (uint64_t)c;
+            uint64_t bits = splitmix64((uint64_t)base[r] + counter * 0x9E3779B97F4A7C15ull);
+            out[width * r + c] = (float)(((double)(bits >> 11) + 0.5) / 9007199254740992.0);
+        }
+}
 """
 
 _FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off", "-fno-math-errno")
@@ -306,7 +326,8 @@ def _library() -> Optional[ctypes.CDLL]:
         library.step_close.argtypes, library.step_close.restype = [ctypes.c_void_p, ctypes.c_long], None
         library.chain_product.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 2
         library.chain_finish.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 5
-        library.chain_product.restype = library.chain_finish.restype = None
+        library.counter_uniform.argtypes = [ctypes.c_long] * 2 + [ctypes.c_void_p] * 3
+        library.chain_product.restype = library.chain_finish.restype = library.counter_uniform.restype = None
     except (OSError, subprocess.SubprocessError, AttributeError) as err:
         log.debug("compiled sampling kernels unavailable (%s); the predictors keep their torch path", err)
         return None
@@ -328,6 +349,21 @@ def _gru_cell(lib: ctypes.CDLL, d: int, h: Tensor, b_hh: Tensor, w_hh_t: Tensor,
     lib.new_gate_open(d)
     nw.tanh_()
     lib.hidden_close(d)
+
+
+def counter_uniform(base: Tensor, start: Tensor, width: int) -> Tensor:
+    """``scenarios.noise.CounterNoise``'s uniforms [rows, width] (float32) at counters ``start[r] + c`` of
+    the stream whose key is ``base[r]`` (int64 [rows], the ``splitmix64`` of episode key and stream): the
+    same integer hash and the same exact conversions, bit for bit. Raises ``RuntimeError`` when
+    :func:`available` is false."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
+    base, start = base.to(torch.int64).contiguous(), start.to(torch.int64).contiguous()
+    out = torch.empty(base.shape[0], width)
+    if out.numel():
+        lib.counter_uniform(base.shape[0], width, base.data_ptr(), start.data_ptr(), out.data_ptr())
+    return out
 
 
 def input_projection(inputs: Tensor, weight: Tensor, bias: Tensor) -> Tensor:

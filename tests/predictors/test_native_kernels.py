@@ -19,7 +19,7 @@ import torch
 from capo.batch import SceneBatch
 from capo.evaluate import episode_seeds, observation_batch, road_spec
 from capo.predictors import native
-from capo.predictors.base import standard_normal, standard_normal_rows
+from capo.predictors.base import sample_uniform, standard_normal, standard_normal_rows
 from capo.predictors.checkpoint import load_predictor
 from capo.predictors.r2p2 import CURB_SCALE, DOOR_SCALE, _scripted_decode_steps
 from capo.scenarios import scenario_config
@@ -173,14 +173,33 @@ def test_more_than_one_thread_keeps_the_torch_path() -> None:
 
 
 @pytest.mark.parametrize("k", [1, 5])
-def test_noise_of_the_valid_agents_equals_the_whole_draw(k: int) -> None:
-    for batch in closed_loop_batches(episodes=6, steps=3):
+@pytest.mark.parametrize("compiled", [True, False])
+def test_noise_of_the_valid_agents_equals_the_whole_draw(k: int, compiled: bool,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    batches = closed_loop_batches(episodes=6, steps=3)
+    want = [standard_normal(batch, k, 30) for batch in batches]  # torch's hash
+    if not compiled:
+        monkeypatch.setattr(native, "_library", lambda: None)
+    for batch, whole in zip(batches, want):
         index = batch.mask.flatten().nonzero().squeeze(1)
-        want = standard_normal(batch, k, 30).flatten(0, 1)[index]
         assert index.numel() > 0
-        assert torch.equal(standard_normal_rows(batch, index, k, 30), want)
+        assert torch.equal(standard_normal_rows(batch, index, k, 30), whole.flatten(0, 1)[index])
     none = standard_normal_rows(batch, index[:0], k, 30)
     assert none.shape == (0, k, 30, 2)
+
+
+@needs_compiler
+@pytest.mark.parametrize("k", [1, 3])
+def test_compiled_hash_draws_torch_hash_noise(k: int) -> None:
+    for batch in closed_loop_batches(episodes=5, steps=2):
+        assert torch.equal(standard_normal(batch, k, 30, fast=True), standard_normal(batch, k, 30))
+        assert torch.equal(sample_uniform(batch, k, fast=True), sample_uniform(batch, k))
+    keys = torch.tensor([-(2**63), -1, 0, 1, 2**63 - 1])  # wrapping products and both kinds of shift
+    from scenarios.noise import _GOLDEN, _TWO53, _shr, splitmix64
+
+    start = torch.tensor([0, 7, 2**40, -5, 3])
+    bits = _shr(splitmix64(keys[:, None] + (start[:, None] + torch.arange(9)) * _GOLDEN), 11).to(torch.float64)
+    assert torch.equal(native.counter_uniform(keys, start, 9), ((bits + 0.5) / _TWO53).to(torch.float32))
 
 
 @pytest.mark.parametrize("kind", ["nll", "attention"])
