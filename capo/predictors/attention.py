@@ -121,8 +121,9 @@ class MixtureDecoder(nn.Module):
             raw = self.out(out)
         raw = raw.unflatten(-1, (self.modes, 4)).transpose(1, 2)  # [M', modes, T, 4]
         lag = self._lag.to(raw.dtype)
-        loc = prior_rows[:, None] + self.step_scale * (lag @ raw[..., :2])
-        var = lag.square() @ torch.exp(2.0 * self.log_scale_gain * raw[..., 2:])
+        product = native.weighted_sums if native_gru else torch.matmul  # the same sums, the zeros skipped
+        loc = prior_rows[:, None] + self.step_scale * product(lag, raw[..., :2])
+        var = product(lag.square(), torch.exp(2.0 * self.log_scale_gain * raw[..., 2:]))
         scale = self.min_std + self.step_scale * var.sqrt()
         logits = self.logits(ctx)
         if index is not None:  # scatter the valid rows into placeholders

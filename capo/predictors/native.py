@@ -279,6 +279,29 @@ void counter_uniform(long rows, long width, const int64_t *base, const int64_t *
             out[width * r + c] = (float)(((double)(bits >> 11) + 0.5) / 9007199254740992.0);
         }
 }
+
+/* out [batch, t, cols] = l [t, t] @ x [batch, t, cols] (x's strides xb, xt, xc) as torch's batched
+   product of these sizes sums (checked by tril_matches_torch): acc = 0, then acc += l[i][q] * x[q]
+   for q = 0..t-1, each product rounded. The t sums of a column advance together (vectorised over i),
+   each still in q order. lt [t, t] is l transposed. */
+void weighted_sums(long batch, long t, long cols, const float *lt, const float *x, long xb, long xt, long xc,
+                   float *out) {
+    float acc[t];
+    for (long b = 0; b < batch; b++)
+        for (long c = 0; c < cols; c++) {
+            const float *xv = x + xb * b + xc * c;
+            for (long i = 0; i < t; i++) acc[i] = 0.0f;
+            for (long q = 0; q < t; q++) {
+                float xq = xv[xt * q];
+                const float *restrict lq = lt + t * q;
+                for (long i = 0; i < t; i++) {
+                    float product = lq[i] * xq;
+                    acc[i] = acc[i] + product;
+                }
+            }
+            for (long i = 0; i < t; i++) out[(b * t + i) * cols + c] = acc[i];
+        }
+}
 """
 
 _FLAGS = ("-O3", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off", "-fno-math-errno")
@@ -327,6 +350,9 @@ def _library() -> Optional[ctypes.CDLL]:
         library.chain_product.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 2
         library.chain_finish.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 5
         library.counter_uniform.argtypes = [ctypes.c_long] * 2 + [ctypes.c_void_p] * 3
+        library.weighted_sums.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_long] * 3 + [
+            ctypes.c_void_p]
+        library.weighted_sums.restype = None
         library.chain_product.restype = library.chain_finish.restype = library.counter_uniform.restype = None
     except (OSError, subprocess.SubprocessError, AttributeError) as err:
         log.debug("compiled sampling kernels unavailable (%s); the predictors keep their torch path", err)
@@ -364,6 +390,47 @@ def counter_uniform(base: Tensor, start: Tensor, width: int) -> Tensor:
     if out.numel():
         lib.counter_uniform(base.shape[0], width, base.data_ptr(), start.data_ptr(), out.data_ptr())
     return out
+
+
+def weighted_sums(weights: Tensor, x: Tensor) -> Tensor:
+    """``weights @ x``: weights [T, T] (mostly lower-triangular, e.g. the attention decoder's lags), x
+    [..., T, C] (any strides) -> [..., T, C] contiguous, with the numbers of torch's product where
+    :func:`tril_matches_torch` (otherwise torch's product itself). Raises ``RuntimeError`` when
+    :func:`available` is false."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled sampling kernels are not available (no C compiler, or CAPO_NATIVE=0)")
+    if not tril_matches_torch() or x.dtype != torch.float32 or x.dim() < 2:
+        return weights @ x
+    lead, (t, cols) = x.shape[:-2], x.shape[-2:]
+    flat = x.reshape(-1, t, cols)  # a view for a sliced last dimension: the strides go to the kernel
+    w = weights.to(torch.float32).t().contiguous()
+    out = torch.empty(flat.shape[0], t, cols)
+    if out.numel():
+        lib.weighted_sums(flat.shape[0], t, cols, w.data_ptr(), flat.data_ptr(), *flat.stride(), out.data_ptr())
+    return out.view(*lead, t, cols)
+
+
+@functools.cache
+def tril_matches_torch() -> bool:
+    """Whether torch's product of a [T, T] weight matrix with a batch of [T, C] matrices sums as
+    ``weighted_sums`` does (products rounded, added in order from 0); checked once on random batches."""
+    lib = _library()
+    if lib is None:
+        return False
+    g = torch.Generator().manual_seed(20261218)
+    for t, batch, cols in ((30, 40, 2), (7, 3, 2), (30, 9, 1)):
+        lag = torch.arange(t)[:, None] - torch.arange(t)[None, :] + 1.0
+        lag = torch.where(lag > 0, lag, torch.zeros_like(lag))
+        for weights in (lag, lag.square()):
+            x = torch.randn(batch, 3, t, 2 * cols, generator=g)[..., :cols]
+            flat, w = x.reshape(-1, t, cols), weights.t().contiguous()
+            got = torch.empty(flat.shape[0], t, cols)
+            lib.weighted_sums(flat.shape[0], t, cols, w.data_ptr(), flat.data_ptr(), *flat.stride(), got.data_ptr())
+            if not torch.equal(got.view_as(x), weights @ x):
+                log.debug("torch's batched product does not sum in order here: the decoder keeps it")
+                return False
+    return True
 
 
 def input_projection(inputs: Tensor, weight: Tensor, bias: Tensor) -> Tensor:

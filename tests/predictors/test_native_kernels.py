@@ -159,6 +159,22 @@ def test_the_chain_check_holds_where_it_says_so(one_thread: None) -> None:
         assert torch.equal(got, torch.mm(a, w.t()))
 
 
+@needs_compiler
+@pytest.mark.parametrize("steps", [1, 7, 30])
+def test_weighted_sums_equal_torch_products(steps: int) -> None:
+    """The attention decoder's lag products: every entry as torch sums it, inf, NaN and signed zeros too."""
+    if not native.tril_matches_torch():
+        pytest.skip("torch's batched product does not sum in order here")
+    lag = torch.arange(steps)[:, None] - torch.arange(steps)[None, :] + 1.0
+    lag = torch.where(lag > 0, lag, torch.zeros_like(lag))
+    raw = torch.randn(41, 3, steps, 4, generator=torch.Generator().manual_seed(steps))
+    raw[0, 0, 0, 1], raw[1, 2, -1, 0], raw[2, 1, :, 0], raw[3, 1, :, 1] = float("inf"), float("nan"), 0.0, -0.0
+    for weights, x in ((lag, raw[..., :2]), (lag.square(), raw[..., 2:].exp())):
+        want, got = weights @ x, native.weighted_sums(weights, x)
+        assert torch.equal(got.nan_to_num(7.0), want.nan_to_num(7.0))
+        assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got.signbit(), want.signbit())
+
+
 def test_more_than_one_thread_keeps_the_torch_path() -> None:
     model = load_predictor(next(CHECKPOINTS.glob("idm-attention-s0-*.safetensors")))
     threads = torch.get_num_threads()
