@@ -366,7 +366,8 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str |
 
     The done cells' training logs go with it: the report's weight statistics and
     degenerate rows (:func:`capo.report.weight_summary`); so do their stored open-loop
-    diagnostics (the diagnose stage): the report's diagnostic columns and correlations.
+    diagnostics (the diagnose stage): the report's diagnostic columns and correlations; and
+    their frontier points (the frontier stage): the report's matched-speed section and figures.
     """
     from capo.report import REFERENCE_OBJECTIVE, build_report
     from capo.store import ResultStore
@@ -380,9 +381,11 @@ def report_grid(out: Path, hashes: Sequence[str] | None = None, reference: str |
             runs = [r for r in runs if r["cell_hash"] in keep]
         train_logs = {r["cell_hash"]: store.train_log(r["cell_hash"]) for r in runs}
         diagnostics = {h: d["metrics"] for h, d in store.diagnostics().items() if d["metrics"] is not None}
+        frontier = store.frontier_episodes()
         if hashes is not None:
             diagnostics = {h: m for h, m in diagnostics.items() if h in keep}
-    return build_report(rows, runs=runs, train_logs=train_logs, diagnostics=diagnostics,
+            frontier = [r for r in frontier if r["cell_hash"] in keep]
+    return build_report(rows, runs=runs, train_logs=train_logs, diagnostics=diagnostics, frontier_rows=frontier,
                         reference=reference or REFERENCE_OBJECTIVE)
 
 

@@ -165,15 +165,31 @@ def to_json(report: Report) -> dict[str, Any]:
                                                        "success_p": c.success_p} for c in cs}
                                         for p, cs in report.correlations.items()},
                        "correlation_note": CORRELATION_NOTE if report.correlations else None,
-                       "degenerate_note": DEGENERATE_NOTE if report.has_degenerate else None})
+                       "degenerate_note": DEGENERATE_NOTE if report.has_degenerate else None,
+                       "frontier": _frontier_json(report)})
+
+
+def _frontier_json(report: Report) -> dict[str, Any] | None:
+    if report.frontier is None:
+        return None
+    from capo.report.frontier import frontier_json
+
+    return frontier_json(report.frontier)
 
 
 def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
-    """Write table.md, table.tex, table.csv and table.json into ``out_dir``; returns the paths."""
+    """Write table.md, table.tex, table.csv and table.json into ``out_dir``, and with frontier rows
+    frontier.csv (one line per matched comparison) and frontier_curves.csv (one per curve point);
+    returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     texts = {"table.md": to_markdown(report), "table.tex": to_latex(report), "table.csv": to_csv(report),
              "table.json": json.dumps(to_json(report), indent=2, allow_nan=False) + "\n"}
+    if report.frontier is not None:
+        from capo.report.frontier import curves_csv, frontier_csv
+
+        texts["frontier.csv"] = frontier_csv(report.frontier)
+        texts["frontier_curves.csv"] = curves_csv(report.frontier)
     paths = []
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")

@@ -56,5 +56,9 @@ def to_latex(report: Report) -> str:
         parts.append(tex_comment(paired_note(report.reference, report.level, report.resamples,
                                              report.bootstrap_seed)))
     parts += [tex_table(t) for t in tables.paired]
+    if report.frontier is not None:
+        from capo.report.frontier import frontier_latex
+
+        parts.append(frontier_latex(report.frontier).rstrip("\n"))
     parts += [f"% note: {latex_escape(n)}" for n in report.notes]
     return "\n\n".join(parts) + "\n"

@@ -54,6 +54,10 @@ def to_markdown(report: Report) -> str:
     parts.append(f"## Paired statistics against {report.reference} (clustered by test episode)")
     parts.append(paired_note(report.reference, report.level, report.resamples, report.bootstrap_seed))
     parts += [md_table(t) for t in tables.paired] or ["No paired statistics."]
+    if report.frontier is not None:
+        from capo.report.frontier import frontier_markdown
+
+        parts.append(frontier_markdown(report.frontier).rstrip("\n"))
     if report.notes:
         parts.append("## Notes\n\n" + "\n".join(f"- {n}" for n in report.notes))
     return "\n\n".join(parts) + "\n"

@@ -94,6 +94,9 @@ class Report:
     # planner -> one rank correlation per open-loop metric against driving (empty without diagnostics)
     correlations: Mapping[str, tuple[MetricCorrelation, ...]] = field(default_factory=dict)
     scenarios: tuple[str, ...] = ()
+    # The frontier stage's curves and matched-speed comparisons (capo.frontier_stats.FrontierAnalysis);
+    # None when the store has no frontier points
+    frontier: Any = None
 
     @property
     def has_diagnostics(self) -> bool:
@@ -185,7 +188,8 @@ class _Groups:
 def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None, scenario: str | None = None,
                  reference: str = REFERENCE_OBJECTIVE, resamples: int = 2000, level: float = 0.95,
                  seed: int = 0, train_logs: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
-                 diagnostics: Mapping[str, Mapping[str, Any]] | None = None) -> Report:
+                 diagnostics: Mapping[str, Mapping[str, Any]] | None = None,
+                 frontier_rows: Iterable[Mapping[str, Any]] | None = None) -> Report:
     """Aggregate episode rows (a :class:`capo.store.ResultStore` or an iterable of row dicts).
 
     Each row needs ``planner, objective, seed, episode_seed, outcome`` and the metric
@@ -203,7 +207,10 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     metrics (:meth:`capo.store.ResultStore.diagnostics`), read from ``source`` when it is a
     store and ``diagnostics`` is None; each row shows their mean and standard error over its
     cells and each planner their rank correlations with its learned cells' collision and
-    success rates.
+    success rates. ``frontier_rows``: the frontier stage's episode rows
+    (:meth:`capo.store.ResultStore.frontier_episodes`), read from ``source`` when it is a store
+    and ``frontier_rows`` is None; the report's matched-speed section
+    (:func:`capo.frontier_stats.analyse_frontier` against ``reference``, same bootstrap settings).
     """
     rows = [r for r in _load_rows(source) if scenario is None or r.get("scenario") == scenario]
     configs = _load_configs(source, runs)
@@ -267,7 +274,22 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     weighted = any(r.weights or r.degenerate for rs in tables.values() for r in rs)
     scenarios = tuple(sorted({str(r["scenario"]) for r in rows if r.get("scenario") is not None}))
     return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol,
-                  weights_note(selection) if weighted else "", correlations, scenarios)
+                  weights_note(selection) if weighted else "", correlations, scenarios,
+                  _frontier(source, frontier_rows, scenario, reference, resamples, level, seed))
+
+
+def _frontier(source: Any, rows: Iterable[Mapping[str, Any]] | None, scenario: str | None, reference: str,
+              resamples: int, level: float, seed: int) -> Any:
+    """The frontier analysis of ``rows`` (a store's frontier rows when None); None without any."""
+    if rows is None:
+        reader = getattr(source, "frontier_episodes", None)
+        rows = reader() if callable(reader) else ()
+    rows = [r for r in rows if scenario is None or r.get("scenario") == scenario]
+    if not rows:
+        return None
+    from capo.frontier_stats import analyse_frontier
+
+    return analyse_frontier(rows, reference=reference, resamples=resamples, seed=seed, level=level)
 
 
 def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]], kinds: Mapping[str, str],

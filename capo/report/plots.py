@@ -197,4 +197,8 @@ def write_plots(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
         paths.append(out / "collisions_vs_speed.png")
         _scatter_plot(report, paths[-1], METRICS["speed"], METRICS["collisions"],
                       "Collisions against mean speed (the safety-speed frontier)")
+    if report.frontier is not None:  # the measured frontier: every arm's curve over cruise speeds
+        from capo.report.frontier import write_frontier_plots
+
+        paths += write_frontier_plots(report.frontier, out)
     return paths

@@ -128,6 +128,10 @@ class _TerminalReport:
         if tables.paired:
             yield Text(paired_note(report.reference, report.level, report.resamples, report.bootstrap_seed),
                        style="dim")
+        if report.frontier is not None:  # the matched-speed comparisons; the curves are in the files
+            from capo.report.frontier import frontier_sections
+
+            yield from (fitted(t) for t in frontier_sections(report.frontier).matched)
         yield from (Text(f"note: {n}", style="dim") for n in report.notes)
         if narrow:
             where = f"in {self.full_tables}" if self.full_tables else "in `capo table DIR`"
