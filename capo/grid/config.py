@@ -208,13 +208,17 @@ class GridConfig:
                 raise ConfigError(f"field {where!r}: {exc}") from None
 
     def _validate_frontier(self) -> None:
+        from capo.registry import OBJECTIVES, PREDICTORS, UnknownNameError
+
         f = self.frontier
-        for where, chosen, grid in (("frontier.objectives", f.objectives, self.objectives),
-                                    ("frontier.baselines", f.baselines, self.baselines)):
-            unknown = [n for n in chosen if n not in grid]
-            if unknown:
-                raise ConfigError(f"field {where!r}: {unknown[0]!r} is not in the grid's "
-                                  f"{where.split('.')[1]} ({', '.join(grid) or 'none'})")
+        # A name the grid does not run is fine (a narrowed preset keeps its frontier); it must be registered.
+        for where, registry, names in (("frontier.objectives", OBJECTIVES, f.objectives),
+                                       ("frontier.baselines", PREDICTORS, f.baselines)):
+            for name in names:
+                try:
+                    registry.get(name)
+                except UnknownNameError as exc:
+                    raise ConfigError(f"field {where!r}: {exc}") from None
         if f.cruise_speeds:
             from capo.evaluate import road_spec
             from capo.scenarios import scenario_config

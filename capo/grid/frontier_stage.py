@@ -73,9 +73,9 @@ def _cell_k(cell: Cell) -> int:
 def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierPoint]:
     """Every point of ``cells`` the ``[frontier]`` config asks for, in the order they should run.
 
-    Trained arms (``frontier.objectives``, default all) at their ``eval.k_learned`` at every cruise
-    speed and at each ``extra_k_learned`` at ``extra_k_speeds``; baselines (``frontier.baselines``,
-    default all) at their own K at every speed, the oracle also at each ``extra_k_oracle``. Order:
+    Trained arms (``frontier.objectives`` the grid runs, default all) at their ``eval.k_learned`` at every cruise
+    speed and at each ``extra_k_learned`` at ``extra_k_speeds``; baselines (``frontier.baselines`` the
+    grid runs, default all) at their own K at every speed, the oracle also at each ``extra_k_oracle``. Order:
     the cells' own K before the extra K, then planner, arm (the order of ``frontier.objectives``,
     then the baselines), seed and speed, so that an interrupted run has the headline points first.
     """

@@ -139,7 +139,7 @@ def test_a_store_without_frontier_tables_reads_no_points():
     ("frontier.cruise_speeds=[25.0]", "frontier.cruise_speeds"),
     ("frontier.cruise_speeds=[-1.0]", "frontier"),
     ("frontier.extra_k_speeds=[13.0]", "frontier"),
-    ("frontier.objectives=[\"grad_true\"]", "frontier.objectives"),
+    ("frontier.objectives=[\"no_such_objective\"]", "frontier.objectives"),
     ("frontier.episodes=10", "frontier.episodes"),
     ("planner_options.idm.no_such_field=1", "planner_options.idm"),
     ("planner_options.nope.x=1", "planner_options.nope"),
@@ -147,6 +147,12 @@ def test_a_store_without_frontier_tables_reads_no_points():
 def test_malformed_frontier_and_planner_options_name_the_field(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         load_grid_config("smoke", ["frontier.cruise_speeds=[12.0]", "frontier.extra_k_speeds=[]", override])
+
+
+def test_a_narrowed_grid_keeps_the_frontier_of_the_arms_it_runs():
+    cfg = load_grid_config("paper", ["objectives=[\"nll\", \"attention\"]", "baselines=[]", "seeds=[0]",
+                                     "planners=[\"idm\"]"])
+    assert {p.cell.objective for p in plan_points(cfg, cell_configs(cfg))} == {"nll"}
 
 
 def test_planner_options_enter_the_planner_spec_and_the_hash():
