@@ -205,7 +205,13 @@ def cmd_grid(args: argparse.Namespace) -> int:
         print(f"{len(summary.diagnose_failed)} open-loop diagnoses failed:")
         for line in summary.diagnose_failed:
             print(f"  diagnose failed: {line}")
-    return 1 if summary.failed or summary.diagnose_failed else 0
+    if summary.frontier_points:
+        print(f"frontier: {summary.frontier_points} points measured")
+    if summary.frontier_failed:  # recorded in the store and retried by the next run
+        print(f"{len(summary.frontier_failed)} frontier points failed:")
+        for line in summary.frontier_failed:
+            print(f"  frontier failed: {line}")
+    return 1 if summary.failed or summary.diagnose_failed or summary.frontier_failed else 0
 
 
 def cmd_table(args: argparse.Namespace) -> int:
