@@ -92,15 +92,16 @@ class FrontierGridConfig:
     missing points. The point at the road's limit with the cell's own K is the cell's rows.
     """
 
-    # [m/s] cruise speeds (planners.base.RoadSpec.cruise_speed), each in (0, the road's limit];
-    # empty = stage off. The limit itself is the cells' default operating point.
+    # [m/s] cruise speeds (planners.base.RoadSpec.cruise_speed) besides the road's limit, each in
+    # (0, the limit]; empty = stage off. The limit, the cells' own operating point, is always a point.
     cruise_speeds: tuple[float, ...] = ()
     episodes: int = 0  # [episodes] per point, the first of the cells' test episodes; 0 = eval.episodes
     objectives: tuple[str, ...] = ()  # trained arms measured; empty = every objective of the grid
     baselines: tuple[str, ...] = ()  # reference predictors measured; empty = every baseline of the grid
     # [samples] test-time K measured besides eval.k_learned for every trained arm, at extra_k_speeds
     extra_k_learned: tuple[int, ...] = ()
-    extra_k_speeds: tuple[float, ...] = ()  # [m/s] where extra_k_learned is measured; empty = every cruise speed
+    # [m/s] where extra_k_learned is measured, each a cruise speed or the limit; empty = every one
+    extra_k_speeds: tuple[float, ...] = ()
     extra_k_oracle: tuple[int, ...] = ()  # [samples] besides eval.k_oracle for the oracle, at every cruise speed
 
     def __post_init__(self) -> None:
@@ -108,9 +109,6 @@ class FrontierGridConfig:
             bad = [s for s in speeds if not (math.isfinite(s) and s > 0.0)]
             if bad:
                 raise ValueError(f"{where} must be positive and finite (m/s), got {bad[0]!r}")
-        missing = sorted(set(self.extra_k_speeds) - set(self.cruise_speeds))
-        if missing:
-            raise ValueError(f"extra_k_speeds must be among cruise_speeds; {missing[0]:g} m/s is not")
         if self.episodes < 0:
             raise ValueError(f"episodes must be >= 0 (0 = eval.episodes), got {self.episodes}")
         bad_k = [k for k in (*self.extra_k_learned, *self.extra_k_oracle) if k < 1]
@@ -228,6 +226,10 @@ class GridConfig:
             if above:
                 raise ConfigError(f"field 'frontier.cruise_speeds': {above[0]:g} m/s is above the road's limit "
                                   f"{limit:g} m/s (scenario {self.scenario!r})")
+            stray = [s for s in f.extra_k_speeds if s not in f.cruise_speeds and s != limit]
+            if stray:
+                raise ConfigError(f"field 'frontier.extra_k_speeds': {stray[0]:g} m/s is neither a cruise speed "
+                                  f"nor the road's limit {limit:g} m/s")
         if f.episodes > self.eval.episodes:
             raise ConfigError(f"field 'frontier.episodes': {f.episodes} is more than eval.episodes "
                               f"({self.eval.episodes}); a point runs the first of the cells' test episodes")

@@ -73,11 +73,12 @@ def _cell_k(cell: Cell) -> int:
 def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierPoint]:
     """Every point of ``cells`` the ``[frontier]`` config asks for, in the order they should run.
 
-    Trained arms (``frontier.objectives`` the grid runs, default all) at their ``eval.k_learned`` at every cruise
-    speed and at each ``extra_k_learned`` at ``extra_k_speeds``; baselines (``frontier.baselines`` the
-    grid runs, default all) at their own K at every speed, the oracle also at each ``extra_k_oracle``. Order:
-    the cells' own K before the extra K, then planner, arm (the order of ``frontier.objectives``,
-    then the baselines), seed and speed, so that an interrupted run has the headline points first.
+    Trained arms (``frontier.objectives`` the grid runs, default all) at their ``eval.k_learned`` at
+    every cruise speed and the road's limit (the cell itself), and at each ``extra_k_learned`` at
+    ``extra_k_speeds``; baselines (``frontier.baselines`` the grid runs, default all) at their own K
+    at every speed, the oracle also at each ``extra_k_oracle``. Order: the cells' own K before the
+    extra K, then planner, arm (the order of ``frontier.objectives``, then the baselines), seed and
+    speed, so that an interrupted run has the headline points first.
     """
     f = cfg.frontier
     if not f.cruise_speeds:
@@ -85,17 +86,16 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierPoint]:
     episodes = f.episodes or cfg.eval.episodes
     arms = list(f.objectives or cfg.objectives) + list(f.baselines or cfg.baselines)
     limits = {s: road_limit(s) for s in {c.scenario for c in cells}}
-    extra_speeds = set(f.extra_k_speeds or f.cruise_speeds)
     ranked = []
     for cell in cells:
         if cell.objective not in arms:
             continue
-        own = _cell_k(cell)
-        ks = [(own, set(f.cruise_speeds))]
+        own, every = _cell_k(cell), {*f.cruise_speeds, limits[cell.scenario]}
+        ks = [(own, every)]
         if cell.kind == "trained":
-            ks += [(k, extra_speeds) for k in f.extra_k_learned if k != own]
+            ks += [(k, set(f.extra_k_speeds) or every) for k in f.extra_k_learned if k != own]
         elif cell.objective == "oracle":
-            ks += [(k, set(f.cruise_speeds)) for k in f.extra_k_oracle if k != own]
+            ks += [(k, every) for k in f.extra_k_oracle if k != own]
         for k, speeds in ks:
             for speed in sorted(speeds):
                 reuses = speed == limits[cell.scenario] and k == own and episodes == cell.eval.episodes

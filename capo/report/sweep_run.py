@@ -35,7 +35,7 @@ def base_overrides(arm: str = ARM, reference: str = REFERENCE, diagnose: bool = 
     """The grid overrides every size shares: the two objectives, no baselines, no frontier stage (no diagnose
     stage)."""
     return [f"objectives={json.dumps([reference, arm])}", "baselines=[]", "frontier.cruise_speeds=[]",
-            "frontier.extra_k_speeds=[]", *([] if diagnose else ["diagnose.frames=0"])]
+            *([] if diagnose else ["diagnose.frames=0"])]
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

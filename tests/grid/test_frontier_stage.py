@@ -95,7 +95,7 @@ def test_rerun_measures_only_missing_points_and_a_failed_point_is_retried(fronti
     again = run_grid(cfg, copy, workers=0, progress=False)
     assert again.ran == 0 and again.frontier_points == 0
 
-    more = replace(cfg, frontier=replace(cfg.frontier, cruise_speeds=(10.0, 12.0, LIMIT)))
+    more = replace(cfg, frontier=replace(cfg.frontier, cruise_speeds=(10.0, 12.0)))
     nll = next(c for c in cell_configs(cfg) if c.objective == "nll")
     with sqlite3.connect(copy / "results.sqlite") as db:  # the nll checkpoint is gone from both places
         db.execute("UPDATE artifacts SET path = '/nonexistent/' || path WHERE cell_hash = ? AND kind = 'checkpoint'",
@@ -138,7 +138,7 @@ def test_a_store_without_frontier_tables_reads_no_points():
 @pytest.mark.parametrize("override, field", [
     ("frontier.cruise_speeds=[25.0]", "frontier.cruise_speeds"),
     ("frontier.cruise_speeds=[-1.0]", "frontier"),
-    ("frontier.extra_k_speeds=[13.0]", "frontier"),
+    ("frontier.extra_k_speeds=[13.0]", "frontier.extra_k_speeds"),
     ("frontier.objectives=[\"no_such_objective\"]", "frontier.objectives"),
     ("frontier.episodes=10", "frontier.episodes"),
     ("planner_options.idm.no_such_field=1", "planner_options.idm"),
@@ -146,7 +146,7 @@ def test_a_store_without_frontier_tables_reads_no_points():
 ])
 def test_malformed_frontier_and_planner_options_name_the_field(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        load_grid_config("smoke", ["frontier.cruise_speeds=[12.0]", "frontier.extra_k_speeds=[]", override])
+        load_grid_config("smoke", ["frontier.cruise_speeds=[12.0]", override])
 
 
 def test_a_narrowed_grid_keeps_the_frontier_of_the_arms_it_runs():
