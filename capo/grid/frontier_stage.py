@@ -20,13 +20,16 @@ from capo.grid.cells import CELL_THREADS, Cell
 from capo.grid.config import GridConfig
 from capo.grid.executors import report_progress, report_stage
 
-__all__ = ["FrontierPoint", "FrontierResult", "frontier_settings", "plan_points", "frontier_task",
+__all__ = ["FrontierTask", "FrontierResult", "frontier_settings", "plan_points", "frontier_task",
            "run_frontier_stage", "road_limit"]
 
 
 @dataclass(frozen=True)
-class FrontierPoint:
-    """One point to measure: ``cell``'s test episodes at ``cruise_speed`` [m/s] with ``k`` samples per agent."""
+class FrontierTask:
+    """One point to measure: ``cell``'s test episodes at ``cruise_speed`` [m/s] with ``k`` samples per agent.
+
+    (A task of the stage; :class:`capo.frontier.FrontierPoint` is a measured point's summary.)
+    """
 
     cell: Cell
     cruise_speed: float  # [m/s]
@@ -47,7 +50,7 @@ class FrontierPoint:
 class FrontierResult:
     """One frontier task's outcome (a worker returns it; the driver writes the store)."""
 
-    point: FrontierPoint
+    point: FrontierTask
     rows: list[dict[str, Any]]
     wall_s: float
     error: str | None = None
@@ -70,7 +73,7 @@ def _cell_k(cell: Cell) -> int:
     return cell.eval.k_learned if cell.kind == "trained" else cell.eval.k_for(cell.objective)
 
 
-def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierPoint]:
+def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
     """Every point of ``cells`` the ``[frontier]`` config asks for, in the order they should run.
 
     Trained arms (``frontier.objectives`` the grid runs, default all) at their ``eval.k_learned`` at
@@ -99,7 +102,7 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierPoint]:
         for k, speeds in ks:
             for speed in sorted(speeds):
                 reuses = speed == limits[cell.scenario] and k == own and episodes == cell.eval.episodes
-                point = FrontierPoint(cell, float(speed), int(k), episodes, reuses)
+                point = FrontierTask(cell, float(speed), int(k), episodes, reuses)
                 rank = (k != own, cfg.planners.index(cell.planner), arms.index(cell.objective), cell.seed, speed)
                 ranked.append((rank, point))
     return [p for _, p in sorted(ranked, key=lambda item: item[0])]
@@ -118,7 +121,7 @@ def _checkpoint(path: str | None, out: Path, cell: Cell) -> str:
     raise FileNotFoundError(f"{cell.label}: checkpoint {path} is missing (nor is it at {local})")
 
 
-def frontier_task(point: FrontierPoint, checkpoint: str | None) -> FrontierResult:
+def frontier_task(point: FrontierTask, checkpoint: str | None) -> FrontierResult:
     """Run one point's test episodes in a worker (``checkpoint``: a trained cell's weights). Never raises."""
     report_stage("frontier")
     start = time.perf_counter()

@@ -14,7 +14,7 @@ from stores import copy_store
 from capo.grid.cells import cell_configs
 from capo.grid.config import ConfigError, load_grid_config
 from capo.grid.driver import run_grid
-from capo.grid.frontier_stage import FrontierPoint, frontier_settings, frontier_task, plan_points, road_limit
+from capo.grid.frontier_stage import FrontierTask, frontier_settings, frontier_task, plan_points, road_limit
 from capo.store import ResultStore
 
 LIMIT = road_limit("jaywalk")
@@ -76,7 +76,7 @@ def test_a_point_at_the_limit_measured_afresh_equals_the_cells_rows(frontier_gri
         for cell in [c for c in cell_configs(cfg) if c.objective in ("nll", "constant_velocity")]:
             checkpoint = store.artifacts(cell.hash).get("checkpoint", {}).get("path")
             k = cell.eval.k_learned if cell.kind == "trained" else cell.eval.k_for(cell.objective)
-            result = frontier_task(FrontierPoint(cell, LIMIT, k, 3, reuses_cell=False), checkpoint)
+            result = frontier_task(FrontierTask(cell, LIMIT, k, 3, reuses_cell=False), checkpoint)
             assert result.error is None, result.error
             assert all(_same(a, b) for a, b in zip(result.rows, store.episodes(cell_hash=cell.hash)))
 
