@@ -36,14 +36,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from capo.registry import make_planner
     from capo.scenarios import scenario_config
 
-    _require_positive(episodes=args.episodes, k=args.k)
+    _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
     cfg = scenario_config(args.scenario, args.split)
     planner = make_planner(args.planner)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed, allow_other_scenario=args.allow_other_scenario)
     k = args.k if args.k is not None else default_k(args.predictor)
     seeds = episode_seeds(args.seed, args.episodes)
     with bar(f"eval {args.planner}/{Path(args.predictor).name}", args.episodes, quiet=args.json) as progress:
-        rows = run_episodes(cfg, planner, predictor, seeds, k, on_episode_done=progress.advancer("main"))
+        rows = run_episodes(cfg, planner, predictor, seeds, k, on_episode_done=progress.advancer("main"),
+                            predict_every=args.predict_every)
     summary = summarize(rows)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -421,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--k", type=int, default=None,
                    help="samples per agent (default: the predictor class's declared default_k; 1 for a checkpoint)")
+    p.add_argument("--predict-every", type=int, default=1, metavar="STEPS",
+                   help="prediction refresh period: between refreshes (and on no step at which an agent came into "
+                        "view) the last prediction is replayed, shifted; changes the rows (default 1: every step)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--allow-other-scenario", action="store_true",
                    help="run a checkpoint trained on another scenario against this one")

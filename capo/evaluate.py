@@ -1,5 +1,8 @@
 """Closed-loop evaluation: episodes in lockstep, one predictor and one planner call per step.
 
+(With ``run_episodes(predict_every=p)``, p > 1, the predictor runs for an episode on one step in ``p``
+and whenever an agent came into view; in between its last predictions are replayed, shifted.)
+
 Per episode it records the outcome, average speed, average absolute jerk, the
 predictor's ADE/FDE against the futures the pedestrians then realise, the control
 error ``|pi(y) - pi(yhat)|`` with ``y`` those realised futures, every fallback
@@ -193,7 +196,7 @@ class Recorder(Protocol):
 def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, seeds: Sequence[int], k: int,
                  on_episode_done: Callable[[int], None] | None = None,
                  recorder: Recorder | None = None, control_error_every: int = 1,
-                 cruise_speed: float | None = None) -> list[dict[str, Any]]:
+                 cruise_speed: float | None = None, predict_every: int = 1) -> list[dict[str, Any]]:
     """Run ``len(seeds)`` episodes in lockstep. Returns one row per episode.
 
     Row keys: :func:`capo.metrics.episode_fields` (``episode_seed, outcome, steps,
@@ -212,6 +215,16 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
 
     ``cruise_speed`` [m/s]: the ego's desired speed (``RoadSpec.cruise_speed``, at most the road's
     limit), given to the planners in their road; None: the limit (the road as the scenario gives it).
+
+    ``predict_every`` [steps]: the prediction's refresh period (1: a prediction every step, the
+    rows of every store). With ``p`` > 1 an episode's agents are predicted afresh (noise keyed by
+    that step) when ``p`` steps have passed since its last refresh, on its first step, and on any
+    step at which one of its agents came into view (its mask turned true), so that no agent is
+    planned against without a prediction of its own; on the other steps the planner gets the last
+    refresh's futures shifted by the steps since, the tail extended at the velocity of their last
+    step (:func:`held_futures`), as a stack whose prediction runs slower than its planner would.
+    ADE/FDE and the control error score the futures the planner got; ``prediction_fallbacks``
+    counts the refreshes' replaced predictions.
     """
     sim = cfg.simulation(seeds)
     road = road_spec(cfg) if cruise_speed is None else replace(road_spec(cfg), cruise_speed=cruise_speed)
@@ -220,6 +233,9 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     acc = _Accumulator(n)
     if control_error_every < 1:
         raise ValueError(f"control_error_every must be >= 1 step, got {control_error_every}")
+    if predict_every < 1:
+        raise ValueError(f"predict_every must be >= 1 step, got {predict_every}")
+    held = _HeldPredictions(n, predict_every) if predict_every > 1 else None
     bounds, brake = (cfg.accel_min, cfg.accel_max), cfg.accel_min
     tally = BoundsTally()
     pending: deque[_Pending] = deque()
@@ -237,15 +253,18 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
         batch = observation_batch(obs, road, idx, episode_keys, sim.t)
         if recorder is not None:
             recorder.record(sim, idx, batch)
-        try:
-            with torch.no_grad():
-                futures = predictor.sample(batch, k).detach().to(torch.float32)
-            if futures.shape[:2] != (len(idx), batch.n_agents) or futures.shape[3:] != (horizon, 2):
-                raise ValueError(f"predictor returned {tuple(futures.shape)}")
-        except Exception:  # noqa: BLE001 - counted as a prediction fallback for every observed agent
-            futures = torch.full((len(idx), batch.n_agents, k, horizon, 2), float("nan"))
-        futures, n_bad = check_futures(futures, batch)
-        acc.prediction_fallbacks[idx] += n_bad.double()
+        if held is None:
+            futures, n_bad = predict(predictor, batch, k, horizon)
+            acc.prediction_fallbacks[idx] += n_bad.double()
+        else:
+            due = held.due(idx, batch.mask)
+            fresh = idx[due]
+            if len(fresh):
+                fresh_batch = batch if bool(due.all()) else observation_batch(obs, road, fresh, episode_keys, sim.t)
+                fresh_futures, n_bad = predict(predictor, fresh_batch, k, horizon)
+                acc.prediction_fallbacks[fresh] += n_bad.double()
+                held.refresh(fresh, fresh_futures)
+            futures = held.futures_now(idx, batch.mask)
         inp = batch.planner_input(futures)
         t0 = time.perf_counter()
         plan = safe_plan(planner, inp, bounds, brake)
@@ -280,6 +299,73 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
 
     return [episode_row(acc.record(e, int(seeds[e]), OUTCOME_NAMES[int(sim.outcome[e])], float(sim.x[e])))
             for e in range(n)]
+
+
+def predict(predictor: Predictor, batch: SceneBatch, k: int, horizon: int) -> tuple[Tensor, Tensor]:
+    """The predictor's futures [B, N, K, T, 2] (float32) for ``batch``, through the safety net: a predictor
+    that raised or returned another shape stands for NaN everywhere, and NaN/inf futures become the agent
+    standing still (:func:`capo.predictors.base.check_futures`). Returns (futures, per-scene count [B] of
+    observed agents whose prediction was replaced)."""
+    try:
+        with torch.no_grad():
+            futures = predictor.sample(batch, k).detach().to(torch.float32)
+        if futures.shape[:2] != (batch.batch_size, batch.n_agents) or futures.shape[3:] != (horizon, 2):
+            raise ValueError(f"predictor returned {tuple(futures.shape)}")
+    except Exception:  # noqa: BLE001 - counted as a prediction fallback for every observed agent
+        futures = torch.full((batch.batch_size, batch.n_agents, k, horizon, 2), float("nan"))
+    return check_futures(futures, batch)
+
+
+def held_futures(futures: Tensor, steps: int) -> Tensor:
+    """Futures [..., T, 2] predicted ``steps`` steps ago, as seen now: the positions from ``steps`` steps
+    on, the last ``steps`` of the horizon continued from the last predicted position at the velocity of
+    the last predicted step (standing still for T = 1). ``steps`` = 0 returns ``futures`` itself."""
+    if steps == 0:
+        return futures
+    horizon = futures.shape[-2]
+    last = futures[..., -1:, :]  # [..., 1, 2]
+    velocity = last - futures[..., -2:-1, :] if horizon > 1 else torch.zeros_like(last)  # [m per step]
+    beyond = torch.arange(max(steps - horizon, 0) + 1, steps + 1, dtype=futures.dtype)[:, None]  # [steps] past T
+    return torch.cat([futures[..., steps:, :], last + beyond * velocity], dim=-2)
+
+
+class _HeldPredictions:
+    """Each episode's last refreshed prediction and its age (``run_episodes(predict_every=p)``, p > 1)."""
+
+    def __init__(self, n: int, every: int) -> None:
+        self.every = every  # [steps] refresh period
+        self.futures: Tensor | None = None  # [n, N, K, T, 2] as predicted at each episode's last refresh
+        self.age = torch.full((n,), every, dtype=torch.int64)  # [steps] since that refresh (due at first)
+        self.seen: Tensor | None = None  # [n, N] bool, the agents in view at each episode's previous step
+
+    def due(self, idx: Tensor, mask: Tensor) -> Tensor:
+        """[A] bool: the episodes ``idx`` to predict afresh now, given their agents in view ``mask`` [A, N]."""
+        due = self.age[idx] >= self.every
+        if self.seen is not None:
+            due |= (mask & ~self.seen[idx]).any(dim=1)  # an agent came into view since the last step
+        return due
+
+    def refresh(self, idx: Tensor, futures: Tensor) -> None:
+        """Keep the fresh futures [A, N, K, T, 2] of the episodes ``idx``."""
+        if self.futures is None:
+            self.futures = torch.zeros(len(self.age), *futures.shape[1:], dtype=futures.dtype)
+        self.futures[idx] = futures
+        self.age[idx] = 0
+
+    def futures_now(self, idx: Tensor, mask: Tensor) -> Tensor:
+        """The futures [A, N, K, T, 2] the planner gets at this step; ages the episodes ``idx`` by a step."""
+        assert self.futures is not None
+        age = self.age[idx]
+        out = self.futures[idx]
+        for steps in age.unique().tolist():
+            if steps:
+                rows = age == steps
+                out[rows] = held_futures(out[rows], steps)
+        if self.seen is None:
+            self.seen = torch.zeros(len(self.age), mask.shape[1], dtype=torch.bool)
+        self.seen[idx] = mask
+        self.age[idx] += 1
+        return out
 
 
 def _score(item: _Pending, realised: Tensor, planner: Planner, bounds: tuple[float, float], brake: float,

@@ -30,7 +30,7 @@ log = logging.getLogger("capo")
 
 # Fields added after stores were written: left out of a cell's dict (and hash) at their default,
 # so a store of the default protocol keeps its hashes.
-_LATER_FIELDS = {"control_error_every": 1, "weight_refresh": 1}
+_LATER_FIELDS = {"control_error_every": 1, "weight_refresh": 1, "predict_every": 1}
 
 
 def _without_defaults(config: Any, later: dict[str, Any]) -> dict[str, Any]:
@@ -316,7 +316,8 @@ def run_cell(cell: Cell, root: str, threads: int = CELL_THREADS,
         if on_stage is not None:
             on_stage("eval")
         rows = run_episodes(test_cfg, planner, trained.model, seeds, k, on_episode_done=on_episode_done,
-                            control_error_every=cell.eval.control_error_every)
+                            control_error_every=cell.eval.control_error_every,
+                            predict_every=cell.eval.predict_every)
         done = time.perf_counter()
         return CellResult(cell, rows, trained.log, trained.artifacts, done - start, train_s=trained_at - start,
                           eval_s=done - trained_at)

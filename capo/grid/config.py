@@ -46,12 +46,18 @@ class EvalConfig:
     # [steps] the control error is scored on every this-many-th step (capo.evaluate.run_episodes):
     # 1 = every step; more saves the second planner call of the other steps (an unbiased subsample)
     control_error_every: int = 1
+    # [steps] prediction refresh period (capo.evaluate.run_episodes): 1 = a prediction every step; more
+    # replays an episode's last prediction, shifted, between refreshes (and on no step at which an agent
+    # came into view), as a stack whose prediction runs slower than its planner: it changes the rows
+    predict_every: int = 1
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.control_error_every < 1:
             raise ValueError(f"control_error_every must be >= 1 step, got {self.control_error_every}")
+        if self.predict_every < 1:
+            raise ValueError(f"predict_every must be >= 1 step, got {self.predict_every}")
         if self.k_learned < 1 or self.k_oracle < 1:
             raise ValueError(f"k_learned and k_oracle must be >= 1, got {self.k_learned}, {self.k_oracle}")
 
@@ -217,6 +223,11 @@ class GridConfig:
                     registry.get(name)
                 except UnknownNameError as exc:
                     raise ConfigError(f"field {where!r}: {exc}") from None
+        if f.cruise_speeds and self.eval.predict_every != 1:
+            # the stage's points (capo.grid.frontier_stage) predict every step, and the point at the limit
+            # is the cell's own rows: a curve would mix both refresh periods
+            raise ConfigError(f"field 'eval.predict_every': {self.eval.predict_every} with a frontier stage "
+                              "(frontier.cruise_speeds) is not supported; the frontier's points predict every step")
         if f.cruise_speeds:
             from capo.evaluate import road_spec
             from capo.scenarios import scenario_config
