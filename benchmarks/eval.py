@@ -1,17 +1,24 @@
-"""Closed-loop evaluation with a learned checkpoint: the reference sampling path against the fast one.
+"""Closed-loop evaluation with a learned checkpoint: the reference sampling path, the fast one, and the fast one
+with a prediction refresh period.
 
     python benchmarks/eval.py [--models r2p2,attention] [--planners idm,stopper,mpc] [--k 1,5]
-                              [--episodes 50] [--seed 0] [--repeats 1]
+                              [--episodes 50] [--seed 0] [--repeats 1] [--predict-every 2]
+                              [--own-checkpoints] [--control-error-every 1]
 
-Both sides are ``capo.evaluate.run_episodes`` on the same paired test episodes of the jaywalk
-scenario, one torch thread as in a grid worker (``capo.grid.cells.CELL_THREADS``), in one process.
-Reference: ``fast_sampling = False`` on the predictor (today's path before the compiled kernels: the
+Every side is ``capo.evaluate.run_episodes`` on the same paired test episodes of the jaywalk scenario,
+one torch thread as in a grid worker (``capo.grid.cells.CELL_THREADS``), in one process.
+Reference: ``fast_sampling = False`` on the predictor (the path before the compiled kernels: the
 scripted R2P2 decoder, torch's GRU modules, the whole noise array). Fast: ``fast_sampling = True``
 (``capo.predictors.native``: the same kernels, the arithmetic between them compiled; the noise of
-the valid agents only). Prints each side's wall and process CPU time, their ratios and the
-predictor's share of the wall time, and asserts that the episode rows are equal float for float
-(every field except the wall-time field ``planner_ms``). The machine may be shared: the CPU-time
-ratio, measured side by side, is the number to read; ``--repeats`` alternates the two sides.
+the valid agents only); the benchmark asserts that its episode rows equal the reference's float for
+float (every field except the wall-time field ``planner_ms``). Fast + option: the fast path with
+``run_episodes(predict_every=P)`` (an explicit option that changes the rows): its paired effect on
+the rows against the fast path is printed (collisions, success, mean speed, ADE, FDE, control error:
+the option's mean minus the fast path's, with a 95 % episode-bootstrap interval, ``capo.stats``).
+Prints each side's wall and process CPU time, their ratios and the predictor's share of the wall time.
+The machine may be shared: the CPU-time ratio, measured side by side, is the number to read;
+``--repeats`` alternates the sides. Checkpoints: ``idm-nll-s0`` (R2P2) and ``idm-attention-s0`` for
+every planner, or with ``--own-checkpoints`` the planner's own (``<planner>-nll-s0``, ...).
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -33,9 +41,14 @@ from capo.predictors import native  # noqa: E402
 from capo.predictors.checkpoint import load_predictor  # noqa: E402
 from capo.registry import make_planner  # noqa: E402
 from capo.scenarios import scenario_config  # noqa: E402
+from capo.stats import paired_test  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECKPOINTS = {"r2p2": "idm-nll-s0", "attention": "idm-attention-s0"}  # results/paper/checkpoints
+CHECKPOINTS = {"r2p2": "nll-s0", "attention": "attention-s0"}  # results/paper/checkpoints/<planner>-<this>-*
+# (row field, label, scale for printing): the option's effect on the rows
+EFFECTS = (("collision", "collisions", 100.0, "pp"), ("success", "success", 100.0, "pp"),
+           ("speed", "speed", 1.0, "m/s"), ("ade", "ADE", 1.0, "m"), ("fde", "FDE", 1.0, "m"),
+           ("control_error", "control error", 1.0, "m/s^2"))
 
 
 class _TimedSample:
@@ -62,6 +75,23 @@ def same_rows(a: list[dict], b: list[dict]) -> bool:
                                     for ra, rb in zip(a, b))
 
 
+def effect_lines(option: list[dict], base: list[dict], label: str) -> list[str]:
+    """The option's rows minus the base's, paired by episode: one line per quantity of :data:`EFFECTS`."""
+    lines = []
+    for field, name, scale, unit in EFFECTS:
+        if field in ("collision", "success"):
+            x = np.array([r["outcome"] == field for r in option], dtype=float)
+            y = np.array([r["outcome"] == field for r in base], dtype=float)
+        else:
+            x, y = np.array([r[field] for r in option], dtype=float), np.array([r[field] for r in base], dtype=float)
+        both = np.isfinite(x) & np.isfinite(y)  # ADE/FDE are NaN in an episode without an observed pedestrian
+        t = paired_test(name, x[both], y[both], binary=field in ("collision", "success"), dropped=int((~both).sum()))
+        lines.append(f"{label} {name:13s} {scale * t.reference_mean:8.3f} -> {scale * t.mean:8.3f} {unit:5s} "
+                     f"diff {scale * t.diff:+.3f} [{scale * t.ci_low:+.3f}, {scale * t.ci_high:+.3f}] "
+                     f"p={t.p_value:.3f} ({t.episodes} episodes)")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="r2p2,attention", help=f"of {', '.join(CHECKPOINTS)}")
@@ -70,40 +100,53 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="runs of each side, alternated")
+    ap.add_argument("--predict-every", type=int, default=2, help="the third side's refresh period (>= 2 steps)")
+    ap.add_argument("--own-checkpoints", action="store_true",
+                    help="each planner's own checkpoint (default: idm's for every planner)")
+    ap.add_argument("--control-error-every", type=int, default=1, help="as eval.control_error_every, every side")
     args = ap.parse_args()
+    if args.predict_every < 2:
+        raise SystemExit("--predict-every must be >= 2 (1 is the fast side)")
     torch.set_num_threads(CELL_THREADS)
     if not native.available():
         raise SystemExit("the compiled kernels are not available here (no C compiler, or CAPO_NATIVE=0)")
     cfg = scenario_config("jaywalk", "test")
     seeds = episode_seeds(args.seed, args.episodes)
-    print(f"{args.episodes} episodes, {CELL_THREADS} torch thread(s), load average {os.getloadavg()[0]:.1f}")
+    option = f"fast+predict_every={args.predict_every}"
+    sides = (("reference", False, 1), ("fast", True, 1), (option, True, args.predict_every))
+    print(f"{args.episodes} episodes, {CELL_THREADS} torch thread(s), control_error_every "
+          f"{args.control_error_every}, load average {os.getloadavg()[0]:.1f}")
     for name in args.models.split(","):
-        checkpoint = next((ROOT / "results/paper/checkpoints").glob(f"{CHECKPOINTS[name]}-*.safetensors"))
-        model = load_predictor(checkpoint, scenario=cfg)
-        timer = _TimedSample(model)
         for k in (int(x) for x in args.k.split(",")):
             for planner in args.planners.split(","):
+                owner = planner if args.own_checkpoints else "idm"
+                checkpoint = next((ROOT / "results/paper/checkpoints").glob(f"{owner}-{CHECKPOINTS[name]}-*.safetensors"))
+                model = load_predictor(checkpoint, scenario=cfg)
+                timer = _TimedSample(model)
                 label = f"[{name} {checkpoint.stem.rsplit('-', 1)[0]} {planner} K={k}]"
-                rows: dict[bool, list[dict]] = {}
-                wall, cpu, share = {False: 0.0, True: 0.0}, {False: 0.0, True: 0.0}, {False: 0.0, True: 0.0}
+                rows: dict[str, list[dict]] = {}
+                wall, cpu, share = ({side: 0.0 for side, _, _ in sides} for _ in range(3))
                 for _ in range(args.repeats):
-                    for fast in (False, True):
+                    for side, fast, every in sides:
                         model.fast_sampling = fast
                         timer.seconds = 0.0
                         start, cpu0 = time.perf_counter(), time.process_time()
-                        rows[fast] = run_episodes(cfg, make_planner(planner), model, seeds, k)
-                        wall[fast] += time.perf_counter() - start
-                        cpu[fast] += time.process_time() - cpu0
-                        share[fast] += timer.seconds
-                equal = same_rows(rows[False], rows[True])
-                steps = sum(r["steps"] for r in rows[True])
-                print(f"{label} {steps} episode-steps; rows equal float for float: {equal}")
-                for fast, side in ((False, "reference"), (True, "fast     ")):
+                        rows[side] = run_episodes(cfg, make_planner(planner), model, seeds, k, predict_every=every,
+                                                  control_error_every=args.control_error_every)
+                        wall[side] += time.perf_counter() - start
+                        cpu[side] += time.process_time() - cpu0
+                        share[side] += timer.seconds
+                equal = same_rows(rows["reference"], rows["fast"])
+                steps = sum(r["steps"] for r in rows["fast"])
+                print(f"{label} {steps} episode-steps; reference and fast rows equal float for float: {equal}")
+                for side, _, _ in sides:
                     n = args.repeats
-                    print(f"{label} {side} wall {wall[fast] / n:7.2f} s  cpu {cpu[fast] / n:7.2f} s"
-                          f"  predictor {100 * share[fast] / wall[fast]:4.1f} % of wall")
-                print(f"{label} ratio reference / fast: cpu {cpu[False] / cpu[True]:.2f}x, "
-                      f"wall {wall[False] / wall[True]:.2f}x", flush=True)
+                    print(f"{label} {side:22s} wall {wall[side] / n:7.2f} s  cpu {cpu[side] / n:7.2f} s"
+                          f"  predictor {100 * share[side] / wall[side]:4.1f} % of wall")
+                for num, den in (("reference", "fast"), ("reference", option), ("fast", option)):
+                    print(f"{label} ratio {num} / {den}: cpu {cpu[num] / cpu[den]:.2f}x, "
+                          f"wall {wall[num] / wall[den]:.2f}x")
+                print("\n".join(effect_lines(rows[option], rows["fast"], f"{label} {option} - fast:")), flush=True)
                 assert equal, f"{label}: the fast path changed the rows"
 
 
