@@ -174,7 +174,7 @@ def _frontier_json(report: Report) -> dict[str, Any] | None:
         return None
     from capo.report.frontier import frontier_json
 
-    return frontier_json(report.frontier)
+    return frontier_json(report.frontier, report.frontier_fits)
 
 
 def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
@@ -188,7 +188,7 @@ def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
     if report.frontier is not None:
         from capo.report.frontier import curves_csv, frontier_csv
 
-        texts["frontier.csv"] = frontier_csv(report.frontier)
+        texts["frontier.csv"] = frontier_csv(report.frontier, report.frontier_fits)
         texts["frontier_curves.csv"] = curves_csv(report.frontier)
     paths = []
     for name, text in texts.items():

@@ -8,7 +8,9 @@ of the frontier stage's episode rows):
   intervals), the headline (each arm's collisions minus the reference's at matched mean speed),
   the speed at matched collision rate, the value of foresight (constant velocity minus the
   oracle at matched speed, per oracle K), and the protocol (cruise speeds, episodes, seeds, K,
-  interpolation, bootstrap, the target rule);
+  interpolation, bootstrap, the target rule); beside each headline difference, as a secondary
+  column, the fitted linear adjustment's difference for the same arm (``fits``:
+  :func:`capo.report.speed.arm_fits`, the grid's cells at their own operating point);
 - :func:`frontier_markdown`, :func:`frontier_latex`, :func:`frontier_csv` (one line per
   comparison), :func:`curves_csv` (one line per curve point), :func:`frontier_json`, and
   :func:`write_frontier_tables` (``frontier.md``, ``.tex``, ``.csv``, ``_curves.csv``, ``.json``);
@@ -24,7 +26,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,10 +51,15 @@ from capo.plugin_info import display_info, latex_escape, order_key
 from capo.report.exports import csv_text, json_safe
 from capo.report.latex import tex_comment, tex_table
 from capo.report.markdown import md_table
+from capo.report.speed import FITTED_RULE, SpeedFit
 from capo.report.tables import Cell, Table
 
 _PCT = 100.0
 _RATE_LABEL = {"collision": "Collisions", "success": "Success", "timeout": "Timeouts"}
+# The fitted linear adjustment of each headline arm (capo.report.speed.arm_fits), keyed by the arm at its cells' K;
+# None: not computed (the report has no run configs, so the cells' K is unknown, or the caller gave no cells).
+Fits = Mapping[ArmKey, SpeedFit] | None
+FITTED_NOTE = f"Fitted: {FITTED_RULE}."
 
 
 # -- printed values ---------------------------------------------------------------------------------
@@ -140,11 +147,55 @@ def _matched_header(first: str, value: str, reference: str, unit: str, level: fl
                  f"[{pct}\\% CI]", short="Δ"), Cell("Dropped"), Cell("Ambiguous", short="Amb."))
 
 
+FITTED_HEADER = Cell("Fitted Δ pp ± SE (linear, cells)", tex=r"Fitted $\Delta$ pp $\pm$ SE (linear, cells)",
+                     short="Fitted Δ")
+
+
 def _matched_table(title: str, results: Sequence[Matched], first: str, value: str, reference: str, unit: str,
-                   level: float, footnotes: Sequence[str] = ()) -> Table:
+                   level: float, footnotes: Sequence[str] = (), fitted: Sequence[Cell] | None = None) -> Table:
+    """A comparison table; ``fitted`` (the headline): per comparison the fitted difference, a column after Δ."""
     outside = tuple(_outside_note(m) for m in results if m.outside)
-    return Table(title, _matched_header(first, value, reference, unit, level), _matched_lines(results),
-                 (*footnotes, *outside), compact=(0, 1, 4, 5, 2, 3, 6))
+    header, lines = _matched_header(first, value, reference, unit, level), _matched_lines(results)
+    compact = (0, 1, 4, 5, 2, 3, 6)
+    if fitted is not None:
+        header = (*header[:5], FITTED_HEADER, *header[5:])
+        lines = tuple((*line[:5], f, *line[5:]) for line, f in zip(lines, fitted))
+        compact = (0, 1, 4, 5, 6, 2, 3, 7)
+    return Table(title, header, lines, (*footnotes, *outside), compact=compact)
+
+
+def fit_of(fits: Fits, m: Matched) -> SpeedFit | None:
+    """The fitted linear adjustment of comparison ``m`` (collisions at matched speed), None without one."""
+    if fits is None or m.given != "speed" or m.quantity != "collision":
+        return None
+    fit = fits.get(m.arm)
+    return fit if fit is not None and fit.objectives[0] == m.reference.objective else None
+
+
+def fitted_text(fit: SpeedFit | None, objective: str) -> str:
+    """``-0.81 ± 0.90 (6 cells)``; ``± n/a`` without residual dof; ``–`` where the fit is not defined."""
+    if fit is None:
+        return "–"
+    value, se = fit.offsets[objective], fit.offsets_se[objective]
+    if not math.isfinite(value):
+        return f"– ({fit.cells} cells)"
+    return f"{value:+.2f} ± {f'{se:.2f}' if math.isfinite(se) else 'n/a'} ({fit.cells} cells)"
+
+
+def _fitted_cell(fit: SpeedFit | None, objective: str) -> Cell:
+    text = fitted_text(fit, objective)
+    return Cell(text, tex=text.replace("–", "--").replace("±", r"$\pm$"))
+
+
+def _fits_note(fits: Fits, scenario: str, planner: str, k: int) -> tuple[str, ...]:
+    """Why a headline table's fitted column is empty, when it is for the whole table."""
+    if fits is None:
+        return ("Fitted: not computed (it needs the grid's cells with their run configs, which give their "
+                "test-time K).",)
+    ks = sorted({a.k for a in fits if (a.scenario, a.planner) == (scenario, planner)})
+    if ks and k not in ks:
+        return (f"Fitted: the cells were measured at K = {', '.join(map(str, ks))}, none at K = {k}.",)
+    return ()
 
 
 def _group(results: Sequence[Matched], scenario: str, planner: str) -> dict[int, list[Matched]]:
@@ -160,8 +211,9 @@ def _targets_of(targets: Sequence[Targets], scenario: str, planner: str) -> list
     return [t for t in targets if (t.scenario, t.planner) == (scenario, planner)]
 
 
-def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str) -> tuple[Table, ...]:
-    """One planner's headline (per K), speed at matched rate (per K) and value of foresight (per oracle K)."""
+def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str, fits: Fits = None) -> tuple[Table, ...]:
+    """One planner's headline (per K, with the fitted column from ``fits``), speed at matched rate (per K) and
+    value of foresight (per oracle K)."""
     name = _planner_name(analysis, scenario, planner)
     ref = display_info(analysis.reference).label
     rate = _RATE_LABEL[analysis.quantity]
@@ -169,8 +221,12 @@ def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str) -> t
     for k, results in sorted(_group(analysis.headline, scenario, planner).items()):
         rules = [f"Targets: {t.rule}." for t in _targets_of(analysis.targets, scenario, planner)
                  if any(a.k == k for a in t.arms)]
+        fitted = None  # the fit is of collisions only
+        if analysis.quantity == "collision":
+            fitted = [_fitted_cell(fit_of(fits, m), m.arm.objective) for m in results]
+            rules += _fits_note(fits, scenario, planner, k)
         out.append(_matched_table(f"Planner {name}, K = {k}: {rate.lower()} against {ref} at matched mean speed",
-                                  results, "Arm", rate, ref, "%", analysis.level, rules))
+                                  results, "Arm", rate, ref, "%", analysis.level, rules, fitted))
     for k, results in sorted(_group(analysis.matched_rate, scenario, planner).items()):
         out.append(_matched_table(f"Planner {name}, K = {k}: mean speed against {ref} at matched "
                                   f"{analysis.quantity} rate (that of {ref}'s mean curve at each target speed)",
@@ -223,10 +279,10 @@ class FrontierSections:
     notes: tuple[str, ...]
 
 
-def frontier_sections(analysis: FrontierAnalysis) -> FrontierSections:
-    """The frontier tables of every planner of ``analysis``."""
+def frontier_sections(analysis: FrontierAnalysis, fits: Fits = None) -> FrontierSections:
+    """The frontier tables of every planner of ``analysis`` (``fits``: the headline's fitted column)."""
     return FrontierSections(protocol_table(analysis), tuple(curve_table(analysis, *p) for p in analysis.planners),
-                            tuple(t for p in analysis.planners for t in matched_tables(analysis, *p)),
+                            tuple(t for p in analysis.planners for t in matched_tables(analysis, *p, fits)),
                             analysis.notes)
 
 
@@ -238,10 +294,16 @@ MATCHED_NOTE = ("Δ: arm − reference at the matched value, per bootstrap repli
                 "different values (the first crossing is used).")
 
 
-def frontier_markdown(analysis: FrontierAnalysis) -> str:
+def fitted_note(analysis: FrontierAnalysis) -> tuple[str, ...]:
+    """How the fitted column was computed, where a headline table has one."""
+    return (FITTED_NOTE,) if analysis.headline and analysis.quantity == "collision" else ()
+
+
+def frontier_markdown(analysis: FrontierAnalysis, fits: Fits = None) -> str:
     """The matched-speed section as GitHub Markdown: protocol, matched comparisons, curves, notes."""
-    s = frontier_sections(analysis)
-    parts = ["## Matched speed: the safety–speed frontier", md_table(s.protocol, heading=False), MATCHED_NOTE]
+    s = frontier_sections(analysis, fits)
+    parts = ["## Matched speed: the safety–speed frontier", md_table(s.protocol, heading=False), MATCHED_NOTE,
+             *fitted_note(analysis)]
     parts += [md_table(t) for t in s.matched] or ["No matched comparison (no arm measured at two cruise speeds "
                                                    "beside its reference)."]
     parts += [md_table(t) for t in s.curves]
@@ -250,10 +312,10 @@ def frontier_markdown(analysis: FrontierAnalysis) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def frontier_latex(analysis: FrontierAnalysis) -> str:
+def frontier_latex(analysis: FrontierAnalysis, fits: Fits = None) -> str:
     """The matched-speed section as LaTeX tabulars; how it was computed as comments."""
-    s = frontier_sections(analysis)
-    parts = [tex_table(s.protocol), tex_comment(MATCHED_NOTE)]
+    s = frontier_sections(analysis, fits)
+    parts = [tex_table(s.protocol), tex_comment(MATCHED_NOTE), *map(tex_comment, fitted_note(analysis))]
     parts += [tex_table(t) for t in (*s.matched, *s.curves)]
     parts += [f"% note: {latex_escape(n)}" for n in s.notes]
     return "\n\n".join(parts) + "\n"
@@ -266,8 +328,18 @@ def _estimate_fields(prefix: str, e: Estimate, scale: float) -> dict[str, Any]:
 MATCHED_SECTIONS = ("matched_speed", "matched_rate", "foresight")
 
 
-def matched_record(section: str, m: Matched) -> dict[str, Any]:
-    """One comparison in printed units: rates in %, their differences in pp, speeds in m/s."""
+def _fitted_fields(fit: SpeedFit | None, objective: str) -> dict[str, Any]:
+    """The fitted linear adjustment's fields [pp, pp per m/s]: NaN / None where there is none."""
+    nan = math.nan
+    return {"fitted_diff": fit.offsets[objective] if fit else nan,
+            "fitted_diff_se": fit.offsets_se[objective] if fit else nan,
+            "fitted_slope": fit.slope if fit else nan, "fitted_slope_se": fit.slope_se if fit else nan,
+            "fitted_cells": fit.cells if fit else None, "fitted_dof": fit.dof if fit else None}
+
+
+def matched_record(section: str, m: Matched, fit: SpeedFit | None = None) -> dict[str, Any]:
+    """One comparison in printed units: rates in %, their differences in pp, speeds in m/s; ``fitted_*``: the
+    fitted linear adjustment's difference for the same arm (:func:`fit_of`; NaN / None without one)."""
     scale, unit = _scale(m.quantity)
     target_scale, target_unit = _scale(m.given)
     return {"section": section, "scenario": m.arm.scenario, "planner": m.arm.planner, "objective": m.arm.objective,
@@ -278,11 +350,11 @@ def matched_record(section: str, m: Matched) -> dict[str, Any]:
                                                                                  scale),
             **_estimate_fields("diff", m.diff, scale), "replicates": m.diff.replicates, "dropped": m.diff.dropped,
             "dropped_arm": m.dropped_arm, "dropped_reference": m.dropped_reference, "ambiguous": m.ambiguous,
-            "outside": "; ".join(m.outside)}
+            "outside": "; ".join(m.outside), **_fitted_fields(fit, m.arm.objective)}
 
 
-def _matched_records(analysis: FrontierAnalysis) -> list[dict[str, Any]]:
-    return [matched_record(name, m) for name, results in zip(
+def _matched_records(analysis: FrontierAnalysis, fits: Fits) -> list[dict[str, Any]]:
+    return [matched_record(name, m, fit_of(fits, m)) for name, results in zip(
         MATCHED_SECTIONS, (analysis.headline, analysis.matched_rate, analysis.foresight)) for m in results]
 
 
@@ -303,9 +375,9 @@ _PLACEHOLDER = Matched(ArmKey("", "", "", 0), ArmKey("", "", "", 0), "speed", 0.
 _MATCHED_FIELDS = tuple(matched_record("", _PLACEHOLDER))  # the CSV header, also without comparisons
 
 
-def frontier_csv(analysis: FrontierAnalysis) -> str:
-    """One line per comparison (:func:`matched_record`; ``section`` names the table); NaN as ``nan``."""
-    return csv_text(_matched_records(analysis), _MATCHED_FIELDS)
+def frontier_csv(analysis: FrontierAnalysis, fits: Fits = None) -> str:
+    """One line per comparison (:func:`matched_record`; ``section`` names the table); NaN as ``nan``, None empty."""
+    return csv_text(_matched_records(analysis, fits), _MATCHED_FIELDS)
 
 
 def curves_csv(analysis: FrontierAnalysis) -> str:
@@ -313,17 +385,20 @@ def curves_csv(analysis: FrontierAnalysis) -> str:
     return csv_text(curve_records(analysis))
 
 
-def frontier_json(analysis: FrontierAnalysis) -> dict[str, Any]:
-    """A JSON-ready dict (NaN as None): settings, rules, targets, every comparison and curve, notes."""
+def frontier_json(analysis: FrontierAnalysis, fits: Fits = None) -> dict[str, Any]:
+    """A JSON-ready dict (NaN as None): settings, rules, targets, every comparison (the headline's with the
+    fitted linear adjustment from ``fits``) and curve, notes."""
     targets = {name: [{"scenario": t.scenario, "planner": t.planner, "arms": [a.label for a in t.arms],
                        "speeds": list(t.speeds), "low": t.low, "high": t.high, "rule": t.rule} for t in ts]
                for name, ts in (("matched_speed", analysis.targets), ("foresight", analysis.foresight_targets))}
-    records = _matched_records(analysis)
+    records = _matched_records(analysis, fits)
     return json_safe({"reference": analysis.reference, "model": analysis.model, "perfect": analysis.perfect,
                        "quantity": analysis.quantity, "resamples": analysis.resamples, "seed": analysis.seed,
                        "level": analysis.level, "margin": analysis.margin,
                        "statistics": {"interpolation": INTERPOLATION_RULE, "matched_rate": MATCHED_RATE_RULE,
                                       "intervals": bootstrap_rule(analysis.resamples, analysis.seed, analysis.level),
+                                      "fitted": FITTED_RULE + ("" if fits is not None else
+                                                               " (not computed: no cells with run configs)"),
                                       "units": "rates in %, differences of rates in pp, speeds in m/s"},
                        "rows": analysis.rows, "duplicates": analysis.duplicates, "conflicts": analysis.conflicts,
                        "targets": targets,
@@ -331,13 +406,14 @@ def frontier_json(analysis: FrontierAnalysis) -> dict[str, Any]:
                        "curves": curve_records(analysis), "notes": list(analysis.notes)})
 
 
-def write_frontier_tables(analysis: FrontierAnalysis, out_dir: str | os.PathLike[str]) -> list[Path]:
+def write_frontier_tables(analysis: FrontierAnalysis, out_dir: str | os.PathLike[str], fits: Fits = None
+                          ) -> list[Path]:
     """Write frontier.md, frontier.tex, frontier.csv, frontier_curves.csv and frontier.json; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    texts = {"frontier.md": frontier_markdown(analysis), "frontier.tex": frontier_latex(analysis),
-             "frontier.csv": frontier_csv(analysis), "frontier_curves.csv": curves_csv(analysis),
-             "frontier.json": json.dumps(frontier_json(analysis), indent=2, allow_nan=False) + "\n"}
+    texts = {"frontier.md": frontier_markdown(analysis, fits), "frontier.tex": frontier_latex(analysis, fits),
+             "frontier.csv": frontier_csv(analysis, fits), "frontier_curves.csv": curves_csv(analysis),
+             "frontier.json": json.dumps(frontier_json(analysis, fits), indent=2, allow_nan=False) + "\n"}
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")
     return [out / name for name in texts]

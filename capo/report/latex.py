@@ -59,6 +59,6 @@ def to_latex(report: Report) -> str:
     if report.frontier is not None:
         from capo.report.frontier import frontier_latex
 
-        parts.append(frontier_latex(report.frontier).rstrip("\n"))
+        parts.append(frontier_latex(report.frontier, report.frontier_fits).rstrip("\n"))
     parts += [f"% note: {latex_escape(n)}" for n in report.notes]
     return "\n\n".join(parts) + "\n"

@@ -57,7 +57,7 @@ def to_markdown(report: Report) -> str:
     if report.frontier is not None:
         from capo.report.frontier import frontier_markdown
 
-        parts.append(frontier_markdown(report.frontier).rstrip("\n"))
+        parts.append(frontier_markdown(report.frontier, report.frontier_fits).rstrip("\n"))
     if report.notes:
         parts.append("## Notes\n\n" + "\n".join(f"- {n}" for n in report.notes))
     return "\n\n".join(parts) + "\n"

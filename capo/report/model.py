@@ -97,6 +97,10 @@ class Report:
     # The frontier stage's curves and matched-speed comparisons (capo.frontier_stats.FrontierAnalysis);
     # None when the store has no frontier points
     frontier: Any = None
+    # Beside the frontier's headline, the fitted linear adjustment of each trained arm against the reference
+    # (capo.report.speed.arm_fits of the rows: ArmKey at the cells' K -> SpeedFit); None without a frontier
+    # or without run configs (they give the cells' K)
+    frontier_fits: Mapping[Any, Any] | None = None
 
     @property
     def has_diagnostics(self) -> bool:
@@ -210,7 +214,9 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
     success rates. ``frontier_rows``: the frontier stage's episode rows
     (:meth:`capo.store.ResultStore.frontier_episodes`), read from ``source`` when it is a store
     and ``frontier_rows`` is None; the report's matched-speed section
-    (:func:`capo.frontier_stats.analyse_frontier` against ``reference``, same bootstrap settings).
+    (:func:`capo.frontier_stats.analyse_frontier` against ``reference``, same bootstrap settings),
+    with the fitted linear adjustment of each trained arm from the cells of ``rows`` and their
+    configs beside it (:func:`capo.report.speed.arm_fits`).
     """
     rows = [r for r in _load_rows(source) if scenario is None or r.get("scenario") == scenario]
     configs = _load_configs(source, runs)
@@ -273,9 +279,14 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
         notes.append("no run configs: the protocol is not recorded.")
     weighted = any(r.weights or r.degenerate for rs in tables.values() for r in rs)
     scenarios = tuple(sorted({str(r["scenario"]) for r in rows if r.get("scenario") is not None}))
+    frontier = _frontier(source, frontier_rows, scenario, reference, resamples, level, seed)
+    fits = None
+    if frontier is not None and configs is not None:
+        from capo.report.speed import arm_fits
+
+        fits = arm_fits(rows, configs, reference)
     return Report(tuple(tables), tables, paired, tuple(notes), reference, level, resamples, seed, protocol,
-                  weights_note(selection) if weighted else "", correlations, scenarios,
-                  _frontier(source, frontier_rows, scenario, reference, resamples, level, seed))
+                  weights_note(selection) if weighted else "", correlations, scenarios, frontier, fits)
 
 
 def _frontier(source: Any, rows: Iterable[Mapping[str, Any]] | None, scenario: str | None, reference: str,

@@ -129,9 +129,14 @@ class _TerminalReport:
             yield Text(paired_note(report.reference, report.level, report.resamples, report.bootstrap_seed),
                        style="dim")
         if report.frontier is not None:  # the matched-speed comparisons; the curves are in the files
-            from capo.report.frontier import frontier_sections
+            from capo.report.frontier import MATCHED_NOTE, fitted_note, frontier_sections
 
-            yield from (fitted(t) for t in frontier_sections(report.frontier).matched)
+            matched = frontier_sections(report.frontier, report.frontier_fits).matched
+            for t in matched:
+                yield fitted(t)
+                yield from (Text(n, style="dim") for n in t.footnotes)
+            if matched:
+                yield Text(" ".join((MATCHED_NOTE, *fitted_note(report.frontier))), style="dim")
         yield from (Text(f"note: {n}", style="dim") for n in report.notes)
         if narrow:
             where = f"in {self.full_tables}" if self.full_tables else "in `capo table DIR`"

@@ -1,7 +1,9 @@
 """The frontier's report pieces (capo.report.frontier) on the hand-built curves of tests/test_frontier_stats.py.
 
 Known answers there: cf_max − nll collisions at 12 m/s is -1.5 pp, at 13.6 m/s -2.3 pp (the default
-targets); cf_max reaches nll's 4 % at 15 m/s (+3 m/s) and never reaches nll's 5.6 %.
+targets); cf_max reaches nll's 4 % at 15 m/s (+3 m/s) and never reaches nll's 5.6 %. Beside the
+headline, the fitted linear adjustment of stores whose cells lie on a known line, or do not
+determine one.
 """
 
 from __future__ import annotations
@@ -10,11 +12,15 @@ import csv
 import io
 import json
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
-from test_frontier_stats import CRUISE, scene
+from rich.console import Console
+from test_frontier_stats import CRUISE, E, arm_rows, cf_rate, nll_rate, scene
 
 from capo.frontier_stats import FrontierAnalysis, analyse_frontier
+from capo.report import Report, build_report, to_json, to_latex, to_markdown, to_terminal, write_tables
 from capo.report.frontier import (
     frontier_csv,
     frontier_json,
@@ -24,6 +30,8 @@ from capo.report.frontier import (
     write_frontier_plots,
     write_frontier_tables,
 )
+from capo.report.speed import adjusted, speed_adjusted_lines
+from capo.store import ResultStore
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +103,152 @@ def test_files_and_a_figure_per_planner(analysis: FrontierAnalysis, tmp_path: Pa
         "Planner jaywalk/idm: safety–speed curves (means over seeds)",
         "Planner other/idm: safety–speed curves (means over seeds)"]
     assert write_frontier_plots(analyse_frontier([], resamples=5), tmp_path / "none") == []
+
+
+# -- the fitted linear adjustment beside the measured difference ------------------------------------
+
+_RUN_KEYS = ("scenario", "planner", "objective", "kind", "seed", "cell_hash", "cruise_speed", "k")
+
+
+def _cell_rows(speed: float, collision_pct: float) -> list[dict[str, Any]]:
+    """A cell's E test episodes at ``speed`` [m/s], the first ``collision_pct`` % of them collisions."""
+    hits = round(collision_pct / 100 * E)
+    return [{"episode_seed": 1000 + e, "outcome": "collision" if e < hits else "success", "steps": 100,
+             "distance": 200.0, "speed": speed} for e in range(E)]
+
+
+def _store(path: Path, cells: dict[tuple[str, int], tuple[float, float]], frontier: list[dict[str, Any]],
+           k_learned: int = 1) -> Path:
+    """A store with the trained ``cells`` ((objective, seed) -> (speed, collision %)), a baseline cell per
+    baseline arm of ``frontier``, and every ``frontier`` row as a point of its arm's cell."""
+    keys = {(r["objective"], r["seed"], r["kind"]) for r in frontier} | {(o, s, "trained") for o, s in cells}
+    with ResultStore(path / "results.sqlite") as store:
+        hashes = {}
+        for objective, seed, kind in sorted(keys):
+            config = {"scenario": "jaywalk", "planner": "idm", "objective": objective, "seed": seed, "kind": kind,
+                      "eval": {"episodes": E, "k_learned": k_learned, "k_oracle": 5, "seed": 0}}
+            rows = _cell_rows(*cells[(objective, seed)]) if kind == "trained" else _cell_rows(10.0, 1.0)
+            hashes[(objective, seed)] = store.finish(config, rows)
+        points: dict[tuple[str, int, float, int], list[dict[str, Any]]] = {}
+        for r in frontier:
+            points.setdefault((r["objective"], r["seed"], r["cruise_speed"], r["k"]), []).append(
+                {k: v for k, v in r.items() if k not in _RUN_KEYS})
+        for (objective, seed, cruise, k), rows in points.items():
+            store.finish_frontier_point(hashes[(objective, seed)], cruise, k, {"episodes": E}, rows)
+    return path
+
+
+def _report(path: Path) -> Report:
+    with ResultStore(path / "results.sqlite", read_only=True) as store:
+        return build_report(store, resamples=100)
+
+
+def _terminal(report: Report) -> str:
+    console = Console(record=True, width=300)
+    console.print(to_terminal(report))
+    return console.export_text()
+
+
+def _headline_rows(md: str, k: int = 1) -> list[list[str]]:
+    """The cells of the Markdown headline table's lines at K = ``k``."""
+    table = md.split(f"#### Planner idm, K = {k}: collisions against R2P2 Gain_y at matched mean speed")[1]
+    table = table.split("####")[0]
+    return [line.strip("| ").split(" | ") for line in table.splitlines() if line.startswith("| R2P2 Weight_pik")]
+
+
+# Cells on one line of +1 pp per m/s, cf_max 3 pp below nll's at the same speed (but 2 pp below it raw).
+KNOWN = {**{("nll", s): (v, v - 8.0) for s, v in enumerate((13.0, 14.0, 15.0))},
+         **{("cf_max", s): (v, v - 11.0) for s, v in enumerate((14.0, 15.0, 16.0))}}
+
+
+def test_the_fitted_column_is_the_cell_level_fit_in_every_format(tmp_path: Path) -> None:
+    report = _report(_store(tmp_path, KNOWN, scene()))
+    md = to_markdown(report)
+    assert "| Fitted Δ pp ± SE (linear, cells) |" in md and "Fitted: pairwise cell-level" in md
+    rows = _headline_rows(md)
+    assert [(r[1], r[4][:5], r[5]) for r in rows] == [("12.00 m/s", "-1.50", "-3.00 ± 0.00 (6 cells)"),
+                                                      ("13.60 m/s", "-2.30", "-3.00 ± 0.00 (6 cells)")]
+    tex = to_latex(report)
+    assert r"Fitted $\Delta$ pp $\pm$ SE (linear, cells)" in tex and r"-3.00 $\pm$ 0.00 (6 cells)" in tex
+    data = json.loads(json.dumps(to_json(report), allow_nan=False))["frontier"]
+    head = data["matched_speed"]
+    assert [(r["fitted_diff"], r["fitted_slope"], r["fitted_cells"], r["fitted_dof"]) for r in head] == [
+        (pytest.approx(-3.0), pytest.approx(1.0), 6, 3)] * 2
+    assert all(r["fitted_diff"] is None and r["fitted_cells"] is None for r in data["matched_rate"] + data["foresight"])
+    assert data["statistics"]["fitted"].startswith("pairwise cell-level")
+    paths = write_tables(report, tmp_path / "tables")
+    lines = list(csv.DictReader(io.StringIO((tmp_path / "tables" / "frontier.csv").read_text())))
+    assert tmp_path / "tables" / "frontier.csv" in paths
+    assert [(float(r["fitted_diff"]), r["fitted_cells"]) for r in lines if r["section"] == "matched_speed"] == [
+        (pytest.approx(-3.0), "6")] * 2
+    terminal = _terminal(report)
+    assert "Fitted Δ" in terminal and terminal.count("-3.00 ± 0.00 (6 cells)") == 2
+
+
+def test_the_fitted_column_carries_the_fit_s_standard_error(tmp_path: Path) -> None:
+    # Off the line: the fit has residuals, so a standard error; the column is capo speed-adjusted's fit.
+    cells = {("nll", 0): (13.0, 5.0), ("nll", 1): (14.0, 7.0), ("nll", 2): (15.0, 7.0),
+             ("cf_max", 0): (14.0, 3.0), ("cf_max", 1): (15.0, 4.0), ("cf_max", 2): (16.0, 6.5)}
+    report = _report(_store(tmp_path, cells, scene()))
+    # Ordinary least squares by hand: coefficients (1, speed, [cf_max]), covariance s^2 (X'X)^-1 with 3 dof.
+    x = np.array([[1.0, v, float(o == "cf_max")] for (o, _), (v, _) in cells.items()])
+    y = np.array([c for _, c in cells.values()])
+    beta = np.linalg.solve(x.T @ x, x.T @ y)
+    se = np.sqrt(np.diag(np.sum((y - x @ beta) ** 2) / 3 * np.linalg.inv(x.T @ x)))
+    assert se[2] > 0.1
+    head = json.loads(json.dumps(to_json(report), allow_nan=False))["frontier"]["matched_speed"]
+    assert head[0]["fitted_diff"] == pytest.approx(beta[2]) and head[0]["fitted_diff_se"] == pytest.approx(se[2])
+    assert head[0]["fitted_slope_se"] == pytest.approx(se[1])
+    assert _headline_rows(to_markdown(report))[0][5] == f"{beta[2]:+.2f} ± {se[2]:.2f} (6 cells)"
+    assert speed_adjusted_lines(tmp_path)[1].endswith(f"{beta[2]:+.2f} ± {se[2]:.2f} pp at matched speed")
+
+
+def test_the_fitted_column_is_a_dash_where_the_fit_is_undefined(tmp_path: Path) -> None:
+    # The cells are the curves' own limit points: every nll cell at 14 m/s, every cf_max cell at 15 m/s, so
+    # speed and objective are the same regressor and the cells do not determine the slope.
+    limit = {(r["objective"], r["seed"]): (r["speed"], 0.0) for r in scene() if r["cruise_speed"] == CRUISE[-1]
+             and r["kind"] == "trained"}
+    limit = {key: (v, 6.0 if key[0] == "nll" else 4.0) for key, (v, _) in limit.items()}
+    beta, se, _ = adjusted([(o, c, v) for (o, _), (v, c) in limit.items()], ["nll", "cf_max"])
+    assert np.isnan(beta).all() and np.isnan(se).all()
+    report = _report(_store(tmp_path / "flat", limit, scene()))
+    assert [r[5] for r in _headline_rows(to_markdown(report))] == ["– (6 cells)"] * 2
+    head = json.loads(json.dumps(to_json(report), allow_nan=False))["frontier"]["matched_speed"]
+    assert [(r["fitted_diff"], r["fitted_diff_se"], r["fitted_cells"]) for r in head] == [(None, None, 6)] * 2
+    assert "-- (6 cells)" in to_latex(report)
+    assert speed_adjusted_lines(tmp_path / "flat") == [
+        "idm: not enough cells (cf_max, nll): 6 cells do not determine the fit"]
+    # One seed per arm: two cells for three coefficients.
+    one = {("nll", 0): (13.0, 5.0), ("cf_max", 0): (14.0, 3.0)}
+    report = _report(_store(tmp_path / "one", one, scene(seeds=(0,))))
+    rows = _headline_rows(to_markdown(report))
+    assert rows and all(r[5] == "– (2 cells)" for r in rows)
+    # No run configs: the cells' K is unknown, so nothing is fitted.
+    rows_only = build_report([dict(r, scenario="jaywalk", planner="idm", objective=o, seed=s)
+                              for (o, s), cell in KNOWN.items() for r in _cell_rows(*cell)],
+                             frontier_rows=scene(), resamples=50)
+    md = to_markdown(rows_only)
+    assert all(r[5] == "–" for r in _headline_rows(md)) and "*Fitted: not computed" in md
+    data = json.loads(json.dumps(to_json(rows_only), allow_nan=False))["frontier"]
+    assert all(r["fitted_diff"] is None and r["fitted_cells"] is None for r in data["matched_speed"])
+
+
+def test_the_fit_stands_beside_the_headline_at_the_cells_own_k_only(tmp_path: Path) -> None:
+    at_k5 = (arm_rows("nll", (10.0, 12.0, 14.0), nll_rate, seeds=(0, 1, 2), k=5)
+             + arm_rows("cf_max", (9.0, 12.0, 15.0), cf_rate, seeds=(0, 1, 2), k=5))
+    md = to_markdown(_report(_store(tmp_path, KNOWN, scene() + at_k5)))
+    assert [r[5] for r in _headline_rows(md, 1)] == ["-3.00 ± 0.00 (6 cells)"] * 2
+    assert [r[5] for r in _headline_rows(md, 5)] == ["–"] * 2
+    assert "*Fitted: the cells were measured at K = 1, none at K = 5.*" in md
+
+
+def test_speed_at_matched_collision_rate_is_in_every_format(tmp_path: Path) -> None:
+    report = _report(_store(tmp_path, KNOWN, scene()))
+    title = "Planner idm, K = 1: mean speed against R2P2 Gain_y at matched collision rate"
+    assert f"#### {title}" in to_markdown(report)
+    assert "% " + title.replace("_", r"\_") in to_latex(report)
+    assert title in _terminal(report)
+    rate = json.loads(json.dumps(to_json(report), allow_nan=False))["frontier"]["matched_rate"]
+    assert rate[0]["target"] == pytest.approx(4.0) and rate[0]["diff"] == pytest.approx(3.0)
+    assert [r["section"] for r in csv.DictReader(io.StringIO(frontier_csv(report.frontier)))].count(
+        "matched_rate") == len(rate) == 2
