@@ -714,6 +714,9 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
             rate = float(first_crossing(ref_speed[0], ref_rate[0], speed)[0])  # the reference's mean-curve rate
             if math.isfinite(rate):
                 matched_rate += [matched_at_rate(boot, a, ref, rate, quantity, level) for a in compared]
+            else:  # said, so that a missing speed-at-matched-rate row is not silent
+                notes.append(f"{planner} K = {k}: {reference}'s mean curve has no {quantity} rate at {speed:.2f} "
+                             f"m/s; no speed at matched {quantity} rate there.")
     for oracle in sorted(a for a in keys if a.objective == perfect):
         cv = _model_arm(keys, oracle.scenario, oracle.planner, model, oracle.k)
         if cv is None:

@@ -328,6 +328,10 @@ def test_given_targets_are_used_as_given() -> None:
     assert [m.target for m in a.headline] == [11.0, 20.0]
     assert a.headline[0].diff.value == pytest.approx(-0.01)
     assert a.headline[1].outside and a.targets[0].rule.startswith("given")
+    # 20 m/s is past nll's curve, so there is no rate to match the speeds at: said, not left out silently.
+    assert [m.target for m in a.matched_rate] == [pytest.approx(0.03)]
+    assert "idm K = 1: nll's mean curve has no collision rate at 20.00 m/s; no speed at matched collision rate " \
+           "there." in a.notes
 
 
 def test_rows_without_a_frontier_still_report() -> None:
