@@ -17,8 +17,64 @@ DEFAULT_SCENARIO = "jaywalk"
 log = logging.getLogger("capo")
 
 
+def parse_scenario_ref(ref: str) -> tuple[str, int | None]:
+    """``"name"`` or ``"name@version"`` -> (name, version or None for the scenario's default)."""
+    name, sep, version = str(ref).partition("@")
+    if not sep:
+        return name, None
+    try:
+        number = int(version)
+    except ValueError:
+        raise ValueError(f"scenario {ref!r}: the version after '@' must be an integer, e.g. 'jaywalk@1'") from None
+    return name, number
+
+
+def _versions(scenario: Scenario) -> tuple[int, ...]:
+    return tuple(getattr(scenario, "versions", ()) or ())
+
+
+def canonical_scenario(ref: str) -> str:
+    """The explicit form of a scenario reference: ``"name@version"`` for a scenario with several
+    versions (the default one filled in), the bare name otherwise. An unknown name or version is
+    a ``ValueError``/``KeyError`` that lists the known ones."""
+    name, version = parse_scenario_ref(ref)
+    scenario = get_scenario(name)
+    versions = _versions(scenario)
+    if not versions:
+        if version is not None and version != scenario.config("train").scenario_version:
+            raise ValueError(f"scenario {name!r} has one version, {scenario.config('train').scenario_version}; "
+                             f"got {ref!r}")
+        return name
+    if version is None:
+        version = int(scenario.default_version)
+    if version not in versions:
+        raise ValueError(f"scenario {name!r} has versions {', '.join(map(str, versions))}; got {ref!r}")
+    return f"{name}@{version}"
+
+
+def stored_scenario_name(ref: str) -> str:
+    """How a cell's scenario enters its hash and the store: the bare name for a scenario's first
+    version (what every store held before scenarios had versions, so those hashes stand),
+    ``"name@version"`` for a later one."""
+    canonical = canonical_scenario(ref)
+    name, version = parse_scenario_ref(canonical)
+    versions = _versions(get_scenario(name))
+    return name if version is None or version == versions[0] else canonical
+
+
+def scenario_from_store(name: str) -> str:
+    """The reference a stored scenario name stands for (the inverse of :func:`stored_scenario_name`):
+    a bare name of a scenario with several versions is its first version."""
+    bare, version = parse_scenario_ref(name)
+    if version is not None:
+        return name
+    versions = _versions(get_scenario(bare))
+    return f"{bare}@{versions[0]}" if versions else bare
+
+
 def get_scenario(name: str = DEFAULT_SCENARIO) -> Scenario:
-    """The registered scenario ``name`` (an unknown name lists the known ones)."""
+    """The registered scenario ``name`` (an unknown name lists the known ones; a ``@version`` suffix is ignored)."""
+    name = parse_scenario_ref(name)[0]
     factory = SCENARIOS.get(name)
     scenario = factory() if isinstance(factory, type) else factory
     if not isinstance(scenario, Scenario):
@@ -27,8 +83,17 @@ def get_scenario(name: str = DEFAULT_SCENARIO) -> Scenario:
 
 
 def scenario_config(name: str = DEFAULT_SCENARIO, split: str = "train") -> ScenarioConfig:
-    """The ``split`` configuration of scenario ``name``."""
-    return get_scenario(name).config(split)
+    """The ``split`` configuration of scenario ``name`` (``"name@version"`` picks a version of a scenario
+    that has several; a bare name gives its default version)."""
+    bare, version = parse_scenario_ref(name)
+    scenario = get_scenario(bare)
+    if version is None:
+        return scenario.config(split)
+    if not _versions(scenario):
+        canonical_scenario(name)  # a single-version scenario: only its own version is accepted
+        return scenario.config(split)
+    canonical_scenario(name)  # an unknown version lists the known ones
+    return scenario.config(split, version=version)
 
 
 def default_config(split: str = "train") -> ScenarioConfig:
@@ -53,4 +118,4 @@ def register_envs() -> None:
 
 
 __all__ = ["DEFAULT_SCENARIO", "get_scenario", "scenario_config", "default_config", "register_scenario",
-           "register_envs"]
+           "register_envs", "parse_scenario_ref", "canonical_scenario", "stored_scenario_name", "scenario_from_store"]

@@ -201,6 +201,11 @@ class Scenario(ABC):
 
     name: ClassVar[str] = ""
     env_id: ClassVar[str | None] = None  # gymnasium id registered by register_envs, if any
+    # Selectable versions of the world, oldest first (empty: one version). A scenario with several
+    # takes ``config(split, version=...)``; ``default_version`` is what a bare name gives. capo
+    # stores a cell of the first version under the bare name (the hashes from before versions).
+    versions: ClassVar[tuple[int, ...]] = ()
+    default_version: ClassVar[int | None] = None
 
     @abstractmethod
     def config(self, split: str = "train") -> ScenarioConfig:

@@ -14,6 +14,10 @@ chance and crossing propensity.
 
 The same :func:`step` is used by the simulation and by :func:`sample_futures` (the
 oracle); only the noise source differs.
+
+Version 2 (:class:`IntentPedestrianConfig`, scenario version 2) announces most crossings: see
+:class:`CrossingIntent`. Version 1's arithmetic is untouched by it (the version-2 step runs after
+version 1's and only where the config asks for it).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from ..noise import GeneratorNoise, Noise, box_muller
 from .geometry import RoadGeometry
 
 WALK, PAUSE, CROSS = 0, 1, 2
+APPROACH, WAIT, LOITER = 3, 4, 5  # version 2: to the kerb; at the kerb, then crossing; at the kerb, then on
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,37 @@ class PedestrianConfig:
     types: tuple[PedestrianType, ...] = DEFAULT_TYPES
 
 
+@dataclass(frozen=True)
+class CrossingIntent:
+    """Version 2's announced crossings: what a pedestrian who decides to cross does first.
+
+    A crossing decision (the version-1 hazard, without its curb term) is *announced* with
+    probability ``announce_share``: the pedestrian leaves its path and walks straight to the kerb,
+    ``approach_ahead`` metres further along its way, and stands there. On arrival its intent is
+    drawn: it waits ``wait_min``-``wait_max`` seconds and crosses (mode WAIT), or, with probability
+    ``balk_chance``, waits as long and walks on along its sidewalk (mode LOITER). The rest of the
+    decisions are *sudden*: the crossing starts where the pedestrian stands, as in version 1. The
+    intent and the time left are hidden state: the oracle knows them, a learned model sees a
+    pedestrian who turned to the kerb and stands there, constant velocity sees one standing still.
+    """
+
+    announce_share: float = 0.9  # [-] share of crossing decisions that are announced
+    approach_ahead: float = 2.0  # [m] along the pedestrian's way, of the kerb point it walks to
+    wait_min: float = 1.0  # [s] time at the kerb before it crosses (or walks on)
+    wait_max: float = 3.0  # [s]
+    balk_chance: float = 0.2  # [-] an announced crosser that walks on instead
+
+
+@dataclass(frozen=True)
+class IntentPedestrianConfig(PedestrianConfig):
+    """Version 2's behaviour: version 1's, with announced crossings (:class:`CrossingIntent`) and no
+    curb term in the crossing hazard (the kerb is where announced crossers wait, not where sudden
+    ones start; sudden crossings start anywhere on the sidewalk, most of them metres from the road)."""
+
+    cross_curb_gain: float = 0.0  # [-]
+    intent: CrossingIntent = CrossingIntent()
+
+
 @dataclass
 class PedestrianState:
     """State of ``E`` episodes x ``M`` pedestrians. All tensors lead with ``[E, M]``."""
@@ -90,8 +126,8 @@ class PedestrianState:
     kind: Tensor  # [E, M] int64 index into the type table
     traits: Tensor  # [E, M, 4] the type's sigma, commitment, stop chance, crossing propensity
     side: Tensor  # [E, M] int64 sidewalk: 0 right, 1 left (target side while crossing)
-    mode: Tensor  # [E, M] int64 WALK / PAUSE / CROSS
-    timer: Tensor  # [E, M] s: pause time left (>0) or cooldown left (<0)
+    mode: Tensor  # [E, M] int64 WALK / PAUSE / CROSS (version 2 also APPROACH / WAIT / LOITER)
+    timer: Tensor  # [E, M] s: pause or kerb-wait time left (>0) or cooldown left (<0)
 
     def repeat(self, k: int) -> "PedestrianState":
         """[E, M] -> [E*K, M], each episode repeated K times consecutively."""
@@ -260,9 +296,70 @@ def step(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, noise
     redraw = reached | arrived
     goal = torch.where(redraw[..., None], new_goal, state.goal)
     beta = torch.where(keep_walking, beta, torch.where(arrived, torch.zeros_like(beta), state.beta))
+    new = PedestrianState(pos=pos, vel=vel, goal=goal, beta=beta, speed=state.speed, kind=state.kind,
+                          traits=state.traits, side=side, mode=mode, timer=timer)
+    if isinstance(cfg, IntentPedestrianConfig):
+        new = _announced_crossings(state, new, start_cross, geo, cfg, noise, u)
+    return new
+
+
+def _announced_crossings(state: PedestrianState, new: PedestrianState, start_cross: Tensor, geo: RoadGeometry,
+                         cfg: IntentPedestrianConfig, noise: Noise, u: Tensor) -> PedestrianState:
+    """Version 2 on top of version 1's step ``state -> new``: announce part of the crossing decisions
+    ``start_cross [E, M]`` and move the pedestrians in APPROACH / WAIT / LOITER (version 1 leaves them still).
+
+    ``u [E, M, 7]``: version 1's uniforms of this step (its goal draws are reused for a loiterer's new
+    goal: version 1 does not use them for a pedestrian that is not walking).
+    """
+    intent, dt = cfg.intent, geo.dt
+    v = noise.uniform(3, (state.pos.shape[1], 3))  # announce?, balk?, wait length
+    approaching, at_kerb = state.mode == APPROACH, (state.mode == WAIT) | (state.mode == LOITER)
+    announce = start_cross & (v[..., 0] < intent.announce_share)
+
+    # An announced decision: back to the state before the step, heading for a kerb point ahead.
+    along = torch.sign(state.goal[..., 0] - state.pos[..., 0])
+    lo, hi = geo.sidewalk_bounds(state.side)
+    kerb_y = torch.where(state.side == 0, hi, lo)
+    kerb = torch.stack([state.pos[..., 0] + along * intent.approach_ahead, kerb_y], dim=-1)
+    goal = torch.where(announce[..., None], kerb, new.goal)
+    side = torch.where(announce, state.side, new.side)
+
+    # Walking to the kerb point (a fresh announcer makes its first step now), straight, at its own speed.
+    heading = approaching | announce
+    to_kerb = goal - state.pos
+    dist = _length(to_kerb)
+    reach = state.speed * dt
+    step_len = torch.minimum(dist, reach)
+    arrive = heading & (dist <= reach)
+    walk_vel = _unit(to_kerb) * (step_len / dt)[..., None]
+
+    # At the kerb: the time left counts down; then a WAIT crosses, a LOITER walks on.
+    timer = torch.where(at_kerb, state.timer - dt, new.timer)
+    done = at_kerb & (timer <= 0.0)
+    crosses = done & (state.mode == WAIT)
+    walks_on = done & (state.mode == LOITER)
+    to_road = torch.where(state.side == 0, 1.0, -1.0)
+    cross_vel = torch.stack([torch.zeros_like(to_road), to_road * cfg.cross_speed], dim=-1)
+
+    vel = torch.where(heading[..., None], walk_vel, new.vel)
+    vel = torch.where((at_kerb & ~crosses)[..., None], torch.zeros_like(vel), vel)
+    vel = torch.where(crosses[..., None], cross_vel, vel)
+    moved = heading | at_kerb
+    pos = torch.where(moved[..., None], state.pos + vel * dt, new.pos)
+
+    wait_len = intent.wait_min + v[..., 2] * (intent.wait_max - intent.wait_min)
+    kerb_mode = torch.where(v[..., 1] < intent.balk_chance, LOITER, WAIT)
+    mode = torch.where(heading, APPROACH, new.mode)
+    mode = torch.where(arrive, kerb_mode, mode)
+    mode = torch.where(crosses, CROSS, mode)
+    mode = torch.where(walks_on, WALK, mode)
+    timer = torch.where(arrive, wait_len, timer)
+    timer = torch.where(walks_on, torch.full_like(timer, -cfg.pause_cooldown), timer)
+    side = torch.where(crosses, 1 - state.side, side)
+    goal = torch.where(walks_on[..., None], _sample_goals(geo, state.side, u[..., 3], u[..., 4]), goal)
+    beta = torch.where(moved, torch.zeros_like(new.beta), new.beta)
     return PedestrianState(pos=pos, vel=vel, goal=goal, beta=beta, speed=state.speed, kind=state.kind,
-                           traits=state.traits,
-                           side=side, mode=mode, timer=timer)
+                           traits=state.traits, side=side, mode=mode, timer=timer)
 
 
 def sample_futures(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianConfig, k: int, horizon: int,
@@ -281,5 +378,5 @@ def sample_futures(state: PedestrianState, geo: RoadGeometry, cfg: PedestrianCon
     return out.reshape(e, k, m, horizon, 2).transpose(1, 2)
 
 
-__all__ = ["PedestrianConfig", "PedestrianState", "PedestrianType", "spawn", "step", "sample_futures",
-           "WALK", "PAUSE", "CROSS"]
+__all__ = ["PedestrianConfig", "IntentPedestrianConfig", "CrossingIntent", "PedestrianState", "PedestrianType",
+           "spawn", "step", "sample_futures", "WALK", "PAUSE", "CROSS", "APPROACH", "WAIT", "LOITER"]

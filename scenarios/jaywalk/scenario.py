@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..base import Renderer, Scenario
-from .sim import JaywalkConfig, jaywalk_config
+from .sim import DEFAULT_VERSION, VERSIONS, JaywalkConfig, jaywalk_config
 
 ENV_ID = "capo/Jaywalk-v0"
 
@@ -15,9 +15,11 @@ class JaywalkScenario(Scenario):
 
     name = "jaywalk"
     env_id = ENV_ID
+    versions = tuple(VERSIONS)
+    default_version = DEFAULT_VERSION
 
-    def config(self, split: str = "train", **overrides: Any) -> JaywalkConfig:
-        return jaywalk_config(split, **overrides)
+    def config(self, split: str = "train", version: int | None = None, **overrides: Any) -> JaywalkConfig:
+        return jaywalk_config(split, version=DEFAULT_VERSION if version is None else version, **overrides)
 
     def renderer(self, config: JaywalkConfig) -> Renderer:
         from .highway import JaywalkRenderer  # highway-env and pygame load only when drawing

@@ -20,7 +20,7 @@ from torch import Tensor
 from ..base import COLLISION, RUNNING, SUCCESS, TIMEOUT, Observation, RoadLayout, check_split
 from ..noise import CounterNoise
 from .geometry import RoadGeometry
-from .pedestrians import PedestrianConfig, PedestrianState, sample_futures, spawn, step
+from .pedestrians import IntentPedestrianConfig, PedestrianConfig, PedestrianState, sample_futures, spawn, step
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,29 @@ class JaywalkConfig:
         return out
 
 
-def jaywalk_config(split: str = "train", **overrides: object) -> JaywalkConfig:
-    """The train or test configuration; the test one raises the crossing hazard."""
+@dataclass(frozen=True)
+class JaywalkV2Config(JaywalkConfig):
+    """Version 2: most crossings are announced (``pedestrians.CrossingIntent``: a pedestrian walks to
+    the kerb and waits there before it steps out), and a pedestrian ahead of the ego's front bumper
+    ignores the car (version 1 froze it in the lane or walked it round the bumper, which the oracle
+    cannot foresee: the colliding episodes of version 1's oracle were those). Beside the car a
+    pedestrian still does not step into it. Everything else is version 1's."""
+
+    scenario_version: ClassVar[int] = 2
+    pedestrians: PedestrianConfig = field(default_factory=IntentPedestrianConfig)
+
+
+VERSIONS: dict[int, type[JaywalkConfig]] = {1: JaywalkConfig, 2: JaywalkV2Config}
+DEFAULT_VERSION = 1  # what a bare "jaywalk" gives
+
+
+def jaywalk_config(split: str = "train", version: int = DEFAULT_VERSION, **overrides: object) -> JaywalkConfig:
+    """The train or test configuration of scenario ``version``; the test one raises the crossing hazard."""
     check_split(split)
-    cfg = replace(JaywalkConfig(), **overrides) if overrides else JaywalkConfig()
+    if version not in VERSIONS:
+        raise ValueError(f"jaywalk has versions {', '.join(map(str, VERSIONS))}, got {version!r}")
+    base = VERSIONS[version]()
+    cfg = replace(base, **overrides) if overrides else base
     if split == "test":
         peds = replace(cfg.pedestrians, cross_rate=cfg.pedestrians.cross_rate * cfg.test_cross_multiplier)
         cfg = replace(cfg, pedestrians=peds, split="test")
@@ -166,8 +185,11 @@ class JaywalkSim:
     def step_world(self) -> None:
         """Advance the pedestrians only (also used after the ego is done, to realise futures)."""
         self.noise.step = self.t
-        # The fifth column, the front bumper, lets a pedestrian blocked in front of the ego walk round it.
-        footprints = torch.cat([self.ego_footprints(self.cfg.pedestrian_clearance), self.x[:, None]], dim=-1)
+        footprints = self.ego_footprints(self.cfg.pedestrian_clearance)
+        if self.cfg.scenario_version >= 2:  # only beside the car: ahead of the bumper a pedestrian ignores it
+            footprints = torch.cat([footprints[:, :1], self.x[:, None], footprints[:, 2:]], dim=-1)
+        else:  # the fifth column, the front bumper, lets a pedestrian blocked in front of the ego walk round it
+            footprints = torch.cat([footprints, self.x[:, None]], dim=-1)
         self.peds = step(self.peds, self.geo, self.cfg.pedestrians, self.noise, obstacles=footprints)
         self.ped_history.append(self.peds.pos)
         self.t += 1
