@@ -2,7 +2,7 @@
 with a prediction refresh period.
 
     python benchmarks/eval.py [--models r2p2,attention] [--planners idm,stopper,mpc] [--k 1,5]
-                              [--episodes 50] [--seed 0] [--repeats 1] [--predict-every 2]
+                              [--episodes 50] [--seed 0] [--repeats 1] [--predict-every 2[,3...]]
                               [--own-checkpoints] [--control-error-every 1]
 
 Every side is ``capo.evaluate.run_episodes`` on the same paired test episodes of the jaywalk scenario,
@@ -12,8 +12,8 @@ scripted R2P2 decoder, torch's GRU modules, the whole noise array). Fast: ``fast
 (``capo.predictors.native``: the same kernels, the arithmetic between them compiled; the noise of
 the valid agents only); the benchmark asserts that its episode rows equal the reference's float for
 float (every field except the wall-time field ``planner_ms``). Fast + option: the fast path with
-``run_episodes(predict_every=P)`` (an explicit option that changes the rows): its paired effect on
-the rows against the fast path is printed (collisions, success, mean speed, ADE, FDE, control error:
+``run_episodes(predict_every=P)`` (an explicit option that changes the rows), one side per P given:
+its paired effect on the rows against the fast path is printed (collisions, success, mean speed, ADE, FDE, control error:
 the option's mean minus the fast path's, with a 95 % episode-bootstrap interval, ``capo.stats``).
 Prints each side's wall and process CPU time, their ratios and the predictor's share of the wall time.
 The machine may be shared: the CPU-time ratio, measured side by side, is the number to read;
@@ -45,7 +45,7 @@ from capo.stats import paired_test  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINTS = {"r2p2": "nll-s0", "attention": "attention-s0"}  # results/paper/checkpoints/<planner>-<this>-*
-# (row field, label, scale for printing): the option's effect on the rows
+# (row field, label, scale, unit) of what the option changes in the rows, printed as scale x value
 EFFECTS = (("collision", "collisions", 100.0, "pp"), ("success", "success", 100.0, "pp"),
            ("speed", "speed", 1.0, "m/s"), ("ade", "ADE", 1.0, "m"), ("fde", "FDE", 1.0, "m"),
            ("control_error", "control error", 1.0, "m/s^2"))
@@ -100,20 +100,21 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="runs of each side, alternated")
-    ap.add_argument("--predict-every", type=int, default=2, help="the third side's refresh period (>= 2 steps)")
+    ap.add_argument("--predict-every", default="2", help="refresh periods of the option's sides (each >= 2 steps)")
     ap.add_argument("--own-checkpoints", action="store_true",
                     help="each planner's own checkpoint (default: idm's for every planner)")
     ap.add_argument("--control-error-every", type=int, default=1, help="as eval.control_error_every, every side")
     args = ap.parse_args()
-    if args.predict_every < 2:
+    periods = [int(x) for x in args.predict_every.split(",")]
+    if min(periods) < 2:
         raise SystemExit("--predict-every must be >= 2 (1 is the fast side)")
     torch.set_num_threads(CELL_THREADS)
     if not native.available():
         raise SystemExit("the compiled kernels are not available here (no C compiler, or CAPO_NATIVE=0)")
     cfg = scenario_config("jaywalk", "test")
     seeds = episode_seeds(args.seed, args.episodes)
-    option = f"fast+predict_every={args.predict_every}"
-    sides = (("reference", False, 1), ("fast", True, 1), (option, True, args.predict_every))
+    options = [f"fast+predict_every={p}" for p in periods]
+    sides = (("reference", False, 1), ("fast", True, 1), *((o, True, p) for o, p in zip(options, periods)))
     print(f"{args.episodes} episodes, {CELL_THREADS} torch thread(s), control_error_every "
           f"{args.control_error_every}, load average {os.getloadavg()[0]:.1f}")
     for name in args.models.split(","):
@@ -143,10 +144,12 @@ def main() -> None:
                     n = args.repeats
                     print(f"{label} {side:22s} wall {wall[side] / n:7.2f} s  cpu {cpu[side] / n:7.2f} s"
                           f"  predictor {100 * share[side] / wall[side]:4.1f} % of wall")
-                for num, den in (("reference", "fast"), ("reference", option), ("fast", option)):
+                pairs = [("reference", "fast"), *((num, o) for o in options for num in ("reference", "fast"))]
+                for num, den in pairs:
                     print(f"{label} ratio {num} / {den}: cpu {cpu[num] / cpu[den]:.2f}x, "
                           f"wall {wall[num] / wall[den]:.2f}x")
-                print("\n".join(effect_lines(rows[option], rows["fast"], f"{label} {option} - fast:")), flush=True)
+                for option in options:
+                    print("\n".join(effect_lines(rows[option], rows["fast"], f"{label} {option} - fast:")), flush=True)
                 assert equal, f"{label}: the fast path changed the rows"
 
 
