@@ -51,7 +51,7 @@ LATERAL_MARGIN = 0.3  # [m] the built-in planners' clearance beside the ego foot
 NO_CONFLICT = 1e4  # [m] conflict gaps at or above this mean "no conflict"
 
 
-def test_config(peds: str | None) -> Any:
+def test_config(peds: str | None, version: int = 1) -> Any:
     """The jaywalk test configuration, with ``peds`` (JSON) overriding ``PedestrianConfig`` fields."""
     overrides = json.loads(peds) if peds else {}
     if "types" in overrides:
@@ -59,7 +59,8 @@ def test_config(peds: str | None) -> Any:
     unknown = set(overrides) - {f.name for f in dataclasses.fields(PedestrianConfig)}
     if unknown:
         raise SystemExit(f"--peds: unknown PedestrianConfig fields {sorted(unknown)}")
-    return JaywalkScenario().config("test", pedestrians=dataclasses.replace(PedestrianConfig(), **overrides))
+    base = JaywalkScenario().config("train", version=version).pedestrians  # the test split scales its cross_rate
+    return JaywalkScenario().config("test", version=version, pedestrians=dataclasses.replace(base, **overrides))
 
 
 Before = Callable[[JaywalkSim, torch.Tensor, PlannerInput, torch.Tensor], None]
@@ -115,7 +116,7 @@ def agent_state(sim: JaywalkSim, e: int, m: int) -> str:
 
 
 def timeouts(args: argparse.Namespace) -> None:
-    cfg = test_config(args.peds)
+    cfg = test_config(args.peds, args.version)
     if args.seeds:
         seeds = [int(s) for s in args.seeds.split(",")]
     else:
@@ -149,7 +150,7 @@ def timeouts(args: argparse.Namespace) -> None:
 
 
 def episode(args: argparse.Namespace) -> None:
-    cfg = test_config(args.peds)
+    cfg = test_config(args.peds, args.version)
 
     def show(sim: JaywalkSim, idx: torch.Tensor, inp: PlannerInput, accel: torch.Tensor) -> None:
         if sim.t % args.every:
@@ -165,7 +166,7 @@ def episode(args: argparse.Namespace) -> None:
 
 
 def collisions(args: argparse.Namespace) -> None:
-    cfg = test_config(args.peds)
+    cfg = test_config(args.peds, args.version)
     seeds = episode_seeds(0, args.episodes)
     shape = (len(seeds), cfg.pedestrians.n_pedestrians)
     start_t = torch.full(shape, -1.0)  # [E, M] s, when the pedestrian's current crossing began
@@ -202,7 +203,7 @@ def touching(sim: JaywalkSim, e: int) -> torch.Tensor:
 
 
 def braking(args: argparse.Namespace) -> None:
-    cfg = test_config(args.peds)
+    cfg = test_config(args.peds, args.version)
     seeds = episode_seeds(0, args.episodes)
     by_cause: Counter[tuple[int, int]] = Counter()  # braking steps by (mode, kind) of the closest conflict
     starts: Counter[int] = Counter()  # crossing starts by kind
@@ -236,6 +237,7 @@ def main() -> None:
         p.add_argument("--planner", default="idm")
         p.add_argument("--planner-options", default=None, help='JSON keyword arguments, e.g. \'{"max_brake": 8}\'')
         p.add_argument("--peds", default=None, help="JSON overrides of PedestrianConfig fields")
+        p.add_argument("--version", type=int, default=1, help="jaywalk version")
         if name in ("collisions", "braking"):
             p.add_argument("--predictor", default="constant_velocity")
         if name != "episode":

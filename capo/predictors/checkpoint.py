@@ -95,7 +95,10 @@ def _recorded_scenario(record: dict[str, Any], sidecar: Path, check_version: boo
 
     name, version, split = (record.get(k, LEGACY_SCENARIO[k]) for k in ("name", "version", "split"))
     try:
-        cfg = get_scenario(name).config(split)
+        scenario = get_scenario(name)
+        # A scenario that keeps several versions rebuilds the recorded one; otherwise the installed one.
+        selectable = int(version) in tuple(getattr(scenario, "versions", ()) or ())
+        cfg = scenario.config(split, version=int(version)) if selectable else scenario.config(split)
     except KeyError as err:  # an unknown scenario: the registry's message lists the known ones
         raise CheckpointError(f"checkpoint {sidecar} was trained on scenario {name!r}, which is not installed: "
                               f"{err}") from err
