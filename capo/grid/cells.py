@@ -66,7 +66,11 @@ class Cell:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form, as stored in the result store (``planner_spec`` decoded)."""
-        out: dict[str, Any] = {"scenario": self.scenario, "planner": self.planner, "planner_spec": self.planner_spec,
+        from capo.scenarios import stored_scenario_name
+
+        # A scenario's first version is stored (and hashed) under its bare name, as before versions existed.
+        out: dict[str, Any] = {"scenario": stored_scenario_name(self.scenario), "planner": self.planner,
+                               "planner_spec": self.planner_spec,
                                "objective": self.objective, "seed": self.seed, "kind": self.kind,
                                "eval": _without_defaults(self.eval, _LATER_FIELDS)}
         if self.kind == "trained":

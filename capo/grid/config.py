@@ -155,12 +155,29 @@ class GridConfig:
     # Not in any cell's hash. The slowest cell measured (results/sweep) took under 2 h.
     cell_timeout_s: float = 6 * 3600.0
 
+    def __post_init__(self) -> None:
+        # "jaywalk" means the scenario's default version: the cells carry the explicit "jaywalk@2"
+        # (capo.scenarios.canonical_scenario); a bad name or version is left for validate() to report.
+        from capo.scenarios import canonical_scenario
+
+        try:
+            object.__setattr__(self, "scenario", canonical_scenario(self.scenario))
+        except (KeyError, ValueError):
+            pass
+
     def validate(self) -> None:
         """Every plugin name resolves; a bad one is a ``ConfigError`` listing the known names."""
         from capo.registry import OBJECTIVES, PLANNERS, PREDICTORS, SCENARIOS, UnknownNameError
+        from capo.scenarios import canonical_scenario, parse_scenario_ref
 
+        try:
+            scenario_name = parse_scenario_ref(self.scenario)[0]
+            SCENARIOS.get(scenario_name)
+            canonical_scenario(self.scenario)
+        except (UnknownNameError, ValueError) as exc:
+            raise ConfigError(f"field 'scenario': {exc}") from None
         checks = [("planners", PLANNERS, self.planners), ("objectives", OBJECTIVES, self.objectives),
-                  ("baselines", PREDICTORS, self.baselines), ("scenario", SCENARIOS, (self.scenario,))]
+                  ("baselines", PREDICTORS, self.baselines)]
         for where, registry, names in checks:
             for name in names:
                 try:

@@ -59,9 +59,9 @@ def cell_dataset_frames(cell: StoredCell) -> int | None:
     config = cell.config
     try:  # the dataset this config would use under the store's own directory
         from capo.data import CollectConfig, dataset_key
-        from capo.scenarios import scenario_config
+        from capo.scenarios import scenario_config, scenario_from_store
 
-        key = dataset_key(scenario_config(config["scenario"], "train"), config["planner_spec"],
+        key = dataset_key(scenario_config(scenario_from_store(config["scenario"]), "train"), config["planner_spec"],
                           CollectConfig(**config["collect"]))
     except (KeyError, TypeError, ValueError):
         return None
