@@ -43,11 +43,12 @@ def wilson(hits: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
 
 
-def pedestrian_config(overrides: dict) -> PedestrianConfig:
+def pedestrian_config(overrides: dict, version: int = 1) -> PedestrianConfig:
+    """The training split's pedestrians of jaywalk ``version`` with ``overrides`` (the test split scales cross_rate)."""
     overrides = dict(overrides)
     if "types" in overrides:
         overrides["types"] = tuple(PedestrianType(**t) for t in overrides["types"])
-    return dataclasses.replace(PedestrianConfig(), **overrides)
+    return dataclasses.replace(JaywalkScenario().config("train", version=version).pedestrians, **overrides)
 
 
 def main() -> None:
@@ -59,12 +60,14 @@ def main() -> None:
     ap.add_argument("--peds", default="{}", help="JSON overrides of PedestrianConfig")
     ap.add_argument("--scenario", default="{}", help="JSON overrides of JaywalkConfig")
     ap.add_argument("--planner-config", default="{}", help='JSON {"planner": {field: value}}')
+    ap.add_argument("--version", type=int, default=1, help="jaywalk version (1: the calibration below was of it)")
     ap.add_argument("--json-out", default=None, help="write the summaries (and outcomes per episode) here")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
     peds, scen, pcfg = json.loads(args.peds), json.loads(args.scenario), json.loads(args.planner_config)
-    cfg = JaywalkScenario().config("test", pedestrians=pedestrian_config(peds), **scen)
+    cfg = JaywalkScenario().config("test", version=args.version, pedestrians=pedestrian_config(peds, args.version),
+                                   **scen)
     seeds = episode_seeds(args.seed, args.episodes)
     label = json.dumps({"peds": peds, "scenario": scen, "planner_config": pcfg, "seed": args.seed,
                         "episodes": args.episodes})

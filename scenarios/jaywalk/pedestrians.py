@@ -110,6 +110,7 @@ class IntentPedestrianConfig(PedestrianConfig):
     curb term in the crossing hazard (the kerb is where announced crossers wait, not where sudden
     ones start; sudden crossings start anywhere on the sidewalk, most of them metres from the road)."""
 
+    cross_rate: float = 0.0045  # [1/s] 1.5x version 1's: the test split's CV-oracle gap (results/calibration.md)
     cross_curb_gain: float = 0.0  # [-]
     intent: CrossingIntent = CrossingIntent()
 

@@ -113,7 +113,7 @@ class JaywalkV2Config(JaywalkConfig):
 
 
 VERSIONS: dict[int, type[JaywalkConfig]] = {1: JaywalkConfig, 2: JaywalkV2Config}
-DEFAULT_VERSION = 1  # what a bare "jaywalk" gives
+DEFAULT_VERSION = 2  # what a bare "jaywalk" gives (new grids); "jaywalk@1" is the paper-store world
 
 
 def jaywalk_config(split: str = "train", version: int = DEFAULT_VERSION, **overrides: object) -> JaywalkConfig:

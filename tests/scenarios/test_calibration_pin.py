@@ -14,7 +14,9 @@ from dataclasses import asdict
 from planners.idm import IDMConfig
 from planners.mpc import MPCConfig
 from planners.stopper import StopperConfig
-from scenarios.jaywalk import JaywalkConfig, PedestrianConfig, PedestrianType, RoadGeometry, jaywalk_config
+from scenarios.jaywalk import JaywalkConfig, JaywalkScenario, PedestrianConfig, PedestrianType, RoadGeometry, jaywalk_config
+from scenarios.jaywalk.pedestrians import CrossingIntent, IntentPedestrianConfig
+from scenarios.jaywalk.sim import JaywalkV2Config
 
 JAYWALK = {
     "split": "train", "past_steps": 10, "future_steps": 30, "warmup_steps": 20, "max_time": 60.0,
@@ -63,10 +65,31 @@ def test_pedestrian_defaults_and_types_are_pinned():
 
 
 def test_test_split_multiplies_the_crossing_rate():
-    test = jaywalk_config("test")
+    test = jaywalk_config("test", version=1)
     assert test.test_cross_multiplier == 3.0
     assert test.pedestrians.cross_rate == PEDESTRIANS["cross_rate"] * 3.0
-    assert jaywalk_config("train").pedestrians.cross_rate == PEDESTRIANS["cross_rate"]
+    assert jaywalk_config("train", version=1).pedestrians.cross_rate == PEDESTRIANS["cross_rate"]
+    assert jaywalk_config("test").pedestrians.cross_rate == V2_PEDESTRIANS["cross_rate"] * 3.0
+
+
+# Version 2 (issue 22): version 1's fields except these, and the announced crossings. Screened on the
+# test split (results/calibration.md, "Version 2"); the defaults of new grids.
+V2_PEDESTRIANS = {**PEDESTRIANS, "cross_rate": 0.0045, "cross_curb_gain": 0.0}
+INTENT = {"announce_share": 0.9, "approach_ahead": 2.0, "wait_min": 1.0, "wait_max": 3.0, "balk_chance": 0.2}
+
+
+def test_version_2_defaults_are_pinned():
+    assert JaywalkScenario.default_version == 2 and JaywalkScenario.versions == (1, 2)
+    cfg = jaywalk_config("train")
+    assert type(cfg) is JaywalkV2Config and cfg.scenario_version == 2
+    fields = asdict(cfg)
+    assert fields.pop("geometry") == asdict(RoadGeometry())
+    peds = fields.pop("pedestrians")
+    assert fields == JAYWALK  # the world around the pedestrians is version 1's
+    assert type(cfg.pedestrians) is IntentPedestrianConfig and cfg.pedestrians.types == TYPES
+    assert peds.pop("intent") == INTENT == asdict(CrossingIntent())
+    peds.pop("types")
+    assert peds == V2_PEDESTRIANS
 
 
 def test_planner_defaults_are_pinned():
