@@ -5,7 +5,8 @@ with a prediction refresh period.
                               [--episodes 50] [--seed 0] [--repeats 1] [--predict-every 2[,3...]]
                               [--own-checkpoints] [--control-error-every 1]
 
-Every side is ``capo.evaluate.run_episodes`` on the same paired test episodes of the jaywalk scenario,
+Every side is ``capo.evaluate.run_episodes`` on the same paired test episodes of the jaywalk scenario
+(version 1, the world of the committed checkpoints),
 one torch thread as in a grid worker (``capo.grid.cells.CELL_THREADS``), in one process.
 Reference: ``fast_sampling = False`` on the predictor (the path before the compiled kernels: the
 scripted R2P2 decoder, torch's GRU modules, the whole noise array). Fast: ``fast_sampling = True``
@@ -111,7 +112,7 @@ def main() -> None:
     torch.set_num_threads(CELL_THREADS)
     if not native.available():
         raise SystemExit("the compiled kernels are not available here (no C compiler, or CAPO_NATIVE=0)")
-    cfg = scenario_config("jaywalk", "test")
+    cfg = scenario_config("jaywalk@1", "test")  # the world of the committed checkpoints
     seeds = episode_seeds(args.seed, args.episodes)
     options = [f"fast+predict_every={p}" for p in periods]
     sides = (("reference", False, 1), ("fast", True, 1), *((o, True, p) for o, p in zip(options, periods)))
@@ -141,9 +142,10 @@ def main() -> None:
                 steps = sum(r["steps"] for r in rows["fast"])
                 print(f"{label} {steps} episode-steps; reference and fast rows equal float for float: {equal}")
                 for side, _, _ in sides:
-                    n = args.repeats
+                    n, side_steps = args.repeats, sum(r["steps"] for r in rows[side])  # the option changes them
                     print(f"{label} {side:22s} wall {wall[side] / n:7.2f} s  cpu {cpu[side] / n:7.2f} s"
-                          f"  predictor {100 * share[side] / wall[side]:4.1f} % of wall")
+                          f"  predictor {100 * share[side] / wall[side]:4.1f} % of wall  {side_steps} episode-steps, "
+                          f"{1e3 * cpu[side] / n / side_steps:.2f} ms cpu each")
                 pairs = [("reference", "fast"), *((num, o) for o in options for num in ("reference", "fast"))]
                 for num, den in pairs:
                     print(f"{label} ratio {num} / {den}: cpu {cpu[num] / cpu[den]:.2f}x, "

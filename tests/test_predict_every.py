@@ -19,7 +19,7 @@ from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from planners.idm import IDMPlanner
 from scenarios.jaywalk import jaywalk_config
 
-CFG = jaywalk_config("test", max_time=8.0)  # short episodes keep the tests quick
+CFG = jaywalk_config("test", version=1, max_time=8.0)  # the committed checkpoints' world; short episodes
 
 
 def _results(row: dict) -> dict:
