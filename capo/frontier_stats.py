@@ -49,7 +49,13 @@ so nothing is resampled on its own:
   ``margin`` of its width at either end (a target at the edge falls outside a resampled curve
   in about half the replicates). Each anchor arm's mean speed at its highest cruise speed (its
   default operating point: the road's limit) is clipped into the inner range; when fewer than
-  two distinct speeds remain, the inner range's ends fill up to two.
+  two distinct speeds remain, the inner range's ends fill up to two. The headline's targets are
+  *joint* (inside every compared arm's curves and the reference's, so every comparison of a
+  planner and K is at the same speeds); where the joint range is empty (an arm far slower than
+  the reference, or one measured at a single cruise speed, would otherwise block every
+  comparison), they are *pairwise*: per compared arm, the rule on the reference and that arm
+  alone; an arm whose pair has no range either is named in the notes with the measured ranges.
+  :attr:`Targets.scope` says which rule gave them (:func:`comparison_targets`).
 
 Rates are fractions of episodes [-] throughout (formatters print % and percentage points);
 speeds are in m/s.
@@ -68,7 +74,7 @@ import math
 import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -207,6 +213,9 @@ class Targets:
     low: float  # [m/s] common range: the highest lowest mean speed over the arms' seed curves (NaN: none)
     high: float  # [m/s] the lowest highest mean speed
     rule: str  # how the speeds were chosen, as printed
+    # "joint": every compared arm and the reference bound them; "pairwise": the reference and one arm (the joint
+    # rule had no target); "given": the caller's speeds
+    scope: str = "joint"
 
 
 @dataclass(frozen=True)
@@ -596,6 +605,27 @@ def _default_speed(boot: FrontierBootstrap, arm: ArmKey) -> float:
     return float(seed_mean(pts, boot.weights[arm][:1], strict=False)[0])
 
 
+def speed_range(boot: FrontierBootstrap, arm: ArmKey) -> tuple[float, float]:
+    """[m/s] (highest lowest, lowest highest) measured mean speed over an arm's seed curves: the range inside
+    every one of them (empty when the first exceeds the second; NaN, NaN without a measured point)."""
+    speed = boot.points[arm][_SPEED, 0]  # [S, C] measured
+    rows = [row for row in speed if np.isfinite(row).any()]
+    if not rows:
+        return math.nan, math.nan
+    return float(max(np.nanmin(r) for r in rows)), float(min(np.nanmax(r) for r in rows))
+
+
+def range_text(boot: FrontierBootstrap, arm: ArmKey) -> str:
+    """An arm's measured speed range (:func:`speed_range`) as printed: ``cf_mean (K = 1) 8.28-9.86 m/s``."""
+    low, high = speed_range(boot, arm)
+    cruise = boot.data.arms[arm].cruise_speeds
+    if len(cruise) < 2:
+        return f"{arm.label} one cruise speed ({cruise[0]:.2f} m/s: mean speed {_default_speed(boot, arm):.2f} m/s)"
+    if low > high:
+        return f"{arm.label} seed curves sharing no speed (highest lowest {low:.2f} > lowest highest {high:.2f} m/s)"
+    return f"{arm.label} {low:.2f}-{high:.2f} m/s"
+
+
 def default_targets(boot: FrontierBootstrap, arms: Sequence[ArmKey], anchors: Sequence[ArmKey] = (),
                     margin: float = DEFAULT_MARGIN) -> Targets:
     """Target speeds inside every seed curve of ``arms``: the anchors' default speeds, clipped (module docstring).
@@ -613,14 +643,8 @@ def default_targets(boot: FrontierBootstrap, arms: Sequence[ArmKey], anchors: Se
     if short:
         return Targets(scenario, planner, tuple(arms), (), math.nan, math.nan,
                        f"no target: {', '.join(short)} measured at fewer than two cruise speeds (no curve)")
-    lows, highs = [], []
-    for a in arms:
-        speed = boot.points[a][_SPEED, 0]  # [S, C] measured
-        for row in speed:
-            if np.isfinite(row).any():
-                lows.append(np.nanmin(row))
-                highs.append(np.nanmax(row))
-    low, high = max(lows), min(highs)
+    ranges = [r for r in (speed_range(boot, a) for a in arms) if math.isfinite(r[0])]
+    low, high = max(r[0] for r in ranges), min(r[1] for r in ranges)
     if low > high:
         return Targets(scenario, planner, tuple(arms), (), float(low), float(high),
                        f"no target: the seed curves share no mean speed (highest lowest {low:.2f} m/s > lowest "
@@ -649,7 +673,40 @@ def given_targets(boot: FrontierBootstrap, arms: Sequence[ArmKey], speeds: Seque
     """Targets as given [m/s] (a target outside a curve is reported by the comparisons, not moved)."""
     t = default_targets(boot, arms, margin=0.0)
     return Targets(t.scenario, t.planner, t.arms, tuple(sorted(float(s) for s in speeds)), t.low, t.high,
-                   "given" + (f"; common range {t.low:.2f}-{t.high:.2f} m/s" if math.isfinite(t.low) else ""))
+                   "given" + (f"; common range {t.low:.2f}-{t.high:.2f} m/s" if math.isfinite(t.low) else ""),
+                   "given")
+
+
+def headline_targets(boot: FrontierBootstrap, reference: ArmKey, compared: Sequence[ArmKey],
+                     anchors: Sequence[ArmKey] = (), margin: float = DEFAULT_MARGIN
+                     ) -> tuple[list[tuple[Targets, tuple[ArmKey, ...]]], list[str]]:
+    """The default targets of one (scenario, planner, K): joint, else pairwise (module docstring).
+
+    Returns ([(targets, the arms compared at them)], notes): one joint entry (every compared
+    arm; no arm when it has no speed, then one pairwise entry per arm follows, an arm whose
+    pair has no speed compared at none), and the notes that say what fell back or was left out.
+    """
+    joint = default_targets(boot, [reference, *compared], anchors, margin)
+    if joint.speeds:
+        return [(joint, tuple(compared))], []
+    planner = f"{reference.planner} K = {reference.k}"
+    notes = [f"{planner}: no joint target ({joint.rule.removeprefix('no target: ')}); pairwise targets instead "
+             f"(each arm with {reference.label} alone)."]
+    plans: list[tuple[Targets, tuple[ArmKey, ...]]] = [(joint, ())]
+    for arm in compared:
+        pair = replace(default_targets(boot, [reference, arm], anchors, margin), scope="pairwise")
+        plans.append((pair, (arm,) if pair.speeds else ()))
+        if not pair.speeds:
+            disjoint = " (no common speed)" if pair.low > pair.high else ""
+            notes.append(f"{planner}: {arm.label} not compared at matched speed, no pairwise target either; measured: "
+                         f"{range_text(boot, reference)}, {range_text(boot, arm)}{disjoint}.")
+    return plans, notes
+
+
+def comparison_targets(targets: Sequence[Targets], m: Matched) -> Targets | None:
+    """The targets (of ``targets``) that a comparison was made at: the entry with speeds whose arms include
+    both of ``m``'s (joint or given: all compared arms; pairwise: the arm and its reference); None if none."""
+    return next((t for t in targets if t.speeds and m.arm in t.arms and m.reference in t.arms), None)
 
 
 # -- the analysis --------------------------------------------------------------------------------
@@ -678,9 +735,11 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
     (default: every trained objective but the reference) minus the reference, ``quantity`` at
     each target speed; ``targets`` [m/s]: for every planner, or per planner name; default
     :func:`default_targets` over the compared arms with ``anchors`` (at the same K, else the
-    anchor's highest K). Speed at matched rate: at the rate of the reference's mean curve at
-    each target speed. Foresight, per planner and K of ``perfect``: ``model`` (at that K, else
-    its lowest) minus ``perfect``, targets inside both curves (anchors: the two arms).
+    anchor's highest K), joint, else pairwise per arm (:func:`headline_targets`). Speed at
+    matched rate: at the rate of the reference's mean curve at each target speed. Foresight,
+    per planner and K of ``perfect``: ``model`` (at that K, else its lowest) minus ``perfect``,
+    targets inside both curves (anchors: the two arms). An objective of ``objectives`` without
+    rows at a planner and K that has the reference is named in the notes.
     """
     data = frontier_data(rows)
     boot = bootstrap_frontier(data, resamples, seed)
@@ -696,27 +755,33 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
             if compared:
                 notes.append(f"{planner} K = {k}: no {reference} arm; no headline comparison.")
             continue
+        if objectives is not None:
+            missing = [o for o in objectives if o != reference and o not in {a.objective for a in group}]
+            if missing:
+                notes.append(f"{planner} K = {k}: no frontier rows of {', '.join(missing)}; not compared.")
         if not compared:
             continue
         given = targets.get(planner) if isinstance(targets, Mapping) else targets
         if given is not None:
             t = given_targets(boot, [ref, *compared], given)
+            plans = [(t, tuple(compared))]
+            if not t.speeds:
+                notes.append(f"{planner} K = {k}: {t.rule}.")
         else:
-            t = default_targets(boot, [ref, *compared],
-                                [x for x in (_anchor(keys, scenario, planner, n, k) for n in anchors) if x], margin)
-        all_targets.append(t)
-        if not t.speeds:
-            notes.append(f"{planner} K = {k}: {t.rule}.")
-        for speed in t.speeds:
-            rows_at = [matched_at_speed(boot, a, ref, speed, quantity, level) for a in compared]
-            headline += rows_at
-            ref_rate, ref_speed = mean_curve(boot, ref, quantity)
-            rate = float(first_crossing(ref_speed[0], ref_rate[0], speed)[0])  # the reference's mean-curve rate
-            if math.isfinite(rate):
-                matched_rate += [matched_at_rate(boot, a, ref, rate, quantity, level) for a in compared]
-            else:  # said, so that a missing speed-at-matched-rate row is not silent
-                notes.append(f"{planner} K = {k}: {reference}'s mean curve has no {quantity} rate at {speed:.2f} "
-                             f"m/s; no speed at matched {quantity} rate there.")
+            plans, why = headline_targets(boot, ref, compared, [x for x in (_anchor(keys, scenario, planner, n, k)
+                                                                             for n in anchors) if x], margin)
+            notes += why
+        ref_rate, ref_speed = mean_curve(boot, ref, quantity)
+        for t, at in plans:
+            all_targets.append(t)
+            for speed in t.speeds if at else ():
+                headline += [matched_at_speed(boot, a, ref, speed, quantity, level) for a in at]
+                rate = float(first_crossing(ref_speed[0], ref_rate[0], speed)[0])  # the reference's mean-curve rate
+                if math.isfinite(rate):
+                    matched_rate += [matched_at_rate(boot, a, ref, rate, quantity, level) for a in at]
+                else:  # said, so that a missing speed-at-matched-rate row is not silent
+                    notes.append(f"{planner} K = {k}: {reference}'s mean curve has no {quantity} rate at "
+                                 f"{speed:.2f} m/s; no speed at matched {quantity} rate there.")
     for oracle in sorted(a for a in keys if a.objective == perfect):
         cv = _model_arm(keys, oracle.scenario, oracle.planner, model, oracle.k)
         if cv is None:
@@ -738,7 +803,9 @@ def default_target_rule(margin: float, anchors: Sequence[str]) -> str:
     """The default target speeds' rule (:func:`default_targets`), as printed."""
     return (f"inside every seed curve of the compared arms, {margin:.0%} of their common range off each end: the "
             f"default operating points (mean speed at the highest cruise speed) of {' and '.join(anchors)}, clipped "
-            f"into it; filled to two with its ends (value of foresight: those of the two compared predictors)")
+            f"into it; filled to two with its ends (value of foresight: those of the two compared predictors); joint "
+            f"(every compared arm of a planner and K with the reference), or where those share no range, pairwise "
+            f"(each arm with the reference alone)")
 
 
 def bootstrap_rule(resamples: int, seed: int, level: float) -> str:
@@ -777,20 +844,34 @@ def matched_text(m: Matched) -> str:
             + (tail if dropped else "") + (f"; {m.ambiguous} replicates cross the target twice" if m.ambiguous else ""))
 
 
+def scope_text(t: Targets) -> str:
+    """Which rule gave targets, as printed: ``joint``, ``given`` or ``pairwise: cf_max (K = 1)``."""
+    return f"pairwise: {', '.join(a.label for a in t.arms[1:])}" if t.scope == "pairwise" else t.scope
+
+
+def scope_of(targets: Sequence[Targets], m: Matched) -> str:
+    """The scope (:attr:`Targets.scope`) of the targets comparison ``m`` was made at; ``unknown`` if none of
+    ``targets`` holds it (a comparison made at the caller's own target)."""
+    t = comparison_targets(targets, m)
+    return t.scope if t is not None else "unknown"
+
+
 def format_analysis(analysis: FrontierAnalysis) -> str:
     """The analysis as text: the targets and rule, then one line per comparison, then the notes."""
     lines = [f"Matched-speed statistics: {bootstrap_rule(analysis.resamples, analysis.seed, analysis.level)}; "
              f"interpolation {INTERPOLATION_RULE}; {analysis.rows} rows, {analysis.duplicates} duplicates dropped."]
-    for title, targets, results in (
-            (f"{analysis.quantity} − {analysis.reference} at matched speed", analysis.targets, analysis.headline),
-            (f"speed − {analysis.reference} at matched {analysis.quantity} rate", (), analysis.matched_rate),
+    for title, printed, chosen, results in (
+            (f"{analysis.quantity} − {analysis.reference} at matched speed", analysis.targets, analysis.targets,
+             analysis.headline),
+            (f"speed − {analysis.reference} at matched {analysis.quantity} rate", (), analysis.targets,
+             analysis.matched_rate),
             (f"value of foresight: {analysis.model} − {analysis.perfect} at matched speed", analysis.foresight_targets,
-             analysis.foresight)):
+             analysis.foresight_targets, analysis.foresight)):
         lines.append("")
         lines.append(f"{title}:")
-        lines += [f"  targets {t.planner}: {', '.join(f'{s:.2f}' for s in t.speeds) or 'none'} m/s ({t.rule})"
-                  for t in targets]
-        lines += [f"  {matched_text(m)}" for m in results] or ["  none"]
+        lines += [f"  targets {t.planner} ({scope_text(t)}): {', '.join(f'{s:.2f}' for s in t.speeds) or 'none'} m/s "
+                  f"({t.rule})" for t in printed]
+        lines += [f"  {matched_text(m)} [{scope_of(chosen, m)} targets]" for m in results] or ["  none"]
     if analysis.notes:
         lines += ["", "Notes:"] + [f"  - {n}" for n in analysis.notes]
     return "\n".join(lines)

@@ -20,6 +20,7 @@ from capo.frontier_stats import (
     analyse_frontier,
     arm_curves,
     bootstrap_frontier,
+    comparison_targets,
     default_targets,
     fastest_crossing,
     first_crossing,
@@ -342,3 +343,93 @@ def test_rows_without_a_frontier_still_report() -> None:
     assert a.headline == () and a.foresight == ()
     assert any("fewer than two cruise speeds" in n for n in a.notes)
     assert "none" in format_analysis(a)
+
+
+# -- joint targets, else pairwise ----------------------------------------------------------------
+
+# grad_pred: 1 % collisions at 11 m/s, +2 pp per m/s (11 / 13 / 15 m/s); slow: 5-7 m/s, below every nll seed's curve.
+SLOW, GRAD = ArmKey("jaywalk", "idm", "slow", 1), ArmKey("jaywalk", "idm", "grad_pred", 1)
+
+
+def grad_rate(v: float) -> float:
+    return 0.02 * (v - 10.5)
+
+
+def apart() -> list[dict[str, Any]]:
+    """The scene with two more trained arms: grad_pred (overlaps nll's 10-14 m/s on 11-14) and slow (does not)."""
+    return (scene() + arm_rows("grad_pred", (11.0, 13.0, 15.0), grad_rate, seeds=(0, 1, 2))
+            + arm_rows("slow", (5.0, 6.0, 7.0), cf_rate, seeds=(0, 1, 2)))
+
+
+def test_an_arm_outside_the_reference_s_range_gives_pairwise_targets_for_the_others() -> None:
+    a = analyse_frontier(apart(), resamples=300)
+    joint, *pairs = a.targets
+    assert joint.scope == "joint" and joint.speeds == () and set(joint.arms) == {NLL, CF, GRAD, SLOW}
+    assert [(t.scope, t.arms) for t in pairs] == [("pairwise", (NLL, CF)), ("pairwise", (NLL, GRAD)),
+                                                  ("pairwise", (NLL, SLOW))]
+    by_arm = {t.arms[1]: t for t in pairs}
+    # nll and cf_max: common 10-14 m/s, inner 10.4-13.6: the oracle's 12 and nll's 14 -> 13.6 (the joint scene's).
+    assert by_arm[CF].speeds == (pytest.approx(12.0), pytest.approx(13.6))
+    # nll and grad_pred: common 11-14 m/s, inner 11.3-13.7: the oracle's 12 and nll's 14 -> 13.7.
+    assert (by_arm[GRAD].low, by_arm[GRAD].high) == (pytest.approx(11.0), pytest.approx(14.0))
+    assert by_arm[GRAD].speeds == (pytest.approx(12.0), pytest.approx(13.7))
+    assert by_arm[SLOW].speeds == () and (by_arm[SLOW].low, by_arm[SLOW].high) == (10.0, 7.0)
+    got = [(m.arm.objective, m.target, m.diff.value) for m in a.headline]
+    assert got == [("cf_max", pytest.approx(12.0), pytest.approx(cf_rate(12.0) - nll_rate(12.0))),
+                   ("cf_max", pytest.approx(13.6), pytest.approx(cf_rate(13.6) - nll_rate(13.6))),
+                   ("grad_pred", pytest.approx(12.0), pytest.approx(grad_rate(12.0) - nll_rate(12.0))),
+                   ("grad_pred", pytest.approx(13.7), pytest.approx(grad_rate(13.7) - nll_rate(13.7)))]
+    assert all(comparison_targets(a.targets, m) is by_arm[m.arm] for m in (*a.headline, *a.matched_rate))
+    assert {m.arm.objective for m in a.matched_rate} == {"cf_max", "grad_pred"}
+    # The arm left out is said, with both measured ranges; so is the fallback.
+    assert ("idm K = 1: slow (K = 1) not compared at matched speed, no pairwise target either; measured: nll (K = 1) "
+            "10.00-14.00 m/s, slow (K = 1) 5.00-7.00 m/s (no common speed).") in a.notes
+    assert any(n.startswith("idm K = 1: no joint target (the seed curves share no mean speed") for n in a.notes)
+    text = format_analysis(a)
+    assert "targets idm (pairwise: grad_pred (K = 1)): 12.00, 13.70 m/s" in text
+    assert "idm grad_pred (K = 1) − nll (K = 1), collision at 13.70 m/s: +0.70 [" in text
+    assert text.count("[pairwise targets]") == len(a.headline) + len(a.matched_rate)
+
+
+def test_a_pairwise_comparison_is_the_comparison_of_that_pair_alone() -> None:
+    # Same rows, same bootstrap draws: the pair's targets and intervals are those of the analysis of the pair.
+    a = analyse_frontier(apart(), resamples=300, seed=2)
+    alone = analyse_frontier(apart(), objectives=["grad_pred"], resamples=300, seed=2)
+    (t,) = alone.targets
+    assert t.scope == "joint" and t.arms == (NLL, GRAD)
+    assert repr(alone.headline) == repr(tuple(m for m in a.headline if m.arm == GRAD))
+    assert repr(alone.matched_rate) == repr(tuple(m for m in a.matched_rate if m.arm == GRAD))
+
+
+def test_an_arm_at_one_cruise_speed_no_longer_blocks_the_others() -> None:
+    one = [r for r in arm_rows("grad_pred", (11.0, 13.0, 15.0), grad_rate, seeds=(0, 1, 2))
+           if r["cruise_speed"] == CRUISE[-1]]
+    a = analyse_frontier(scene() + one, resamples=100)
+    assert [(t.scope, t.speeds) for t in a.targets] == [
+        ("joint", ()), ("pairwise", (pytest.approx(12.0), pytest.approx(13.6))), ("pairwise", ())]
+    assert [(m.arm, m.target) for m in a.headline] == [(CF, pytest.approx(12.0)), (CF, pytest.approx(13.6))]
+    assert ("idm K = 1: grad_pred (K = 1) not compared at matched speed, no pairwise target either; measured: nll "
+            "(K = 1) 10.00-14.00 m/s, grad_pred (K = 1) one cruise speed (20.00 m/s: mean speed 15.00 m/s).") in a.notes
+
+
+def test_joint_targets_stay_first_where_they_exist() -> None:
+    a = analyse_frontier(scene(), resamples=100)
+    (t,) = a.targets
+    assert t.scope == "joint" and all(comparison_targets(a.targets, m) is t for m in a.headline)
+    assert not any("pairwise" in n or "joint" in n for n in a.notes)
+    assert "targets idm (joint): 12.00, 13.60 m/s" in format_analysis(a)
+    # The arm that would empty the joint range, left out by the caller: joint again, the scene's numbers.
+    restricted = analyse_frontier(apart(), objectives=["cf_max", "grad_pred"], resamples=100)
+    (t,) = restricted.targets
+    assert t.scope == "joint" and t.arms == (NLL, CF, GRAD)
+    assert t.speeds == (pytest.approx(12.0), pytest.approx(13.7))  # all three share 11-14 m/s: the pair's range
+    # Given speeds stay given, even where no joint range exists.
+    given = analyse_frontier(apart(), targets=[12.0], resamples=50)
+    assert [(t.scope, t.speeds) for t in given.targets] == [("given", (12.0,))]
+    assert {m.arm.objective for m in given.headline} == {"cf_max", "grad_pred", "slow"}
+
+
+def test_asked_for_objectives_without_rows_are_said() -> None:
+    a = analyse_frontier(scene(), objectives=["cf_max", "cf_mean"], resamples=50)
+    assert "idm K = 1: no frontier rows of cf_mean; not compared." in a.notes
+    assert {m.arm.objective for m in a.headline} == {"cf_max"}
