@@ -221,8 +221,8 @@ def run_episodes(cfg: ScenarioConfig, planner: Planner, predictor: Predictor, se
     that step) when ``p`` steps have passed since its last refresh, on its first step, and on any
     step at which one of its agents came into view (its mask turned true), so that no agent is
     planned against without a prediction of its own; on the other steps the planner gets the last
-    refresh's futures shifted by the steps since, the tail extended at the velocity of their last
-    step (:func:`held_futures`), as a stack whose prediction runs slower than its planner would.
+    refresh's futures shifted by the steps since, the tail extended at their mean velocity over the
+    horizon (:func:`held_futures`), as a stack whose prediction runs slower than its planner would.
     ADE/FDE and the control error score the futures the planner got; ``prediction_fallbacks``
     counts the refreshes' replaced predictions.
     """
@@ -318,13 +318,15 @@ def predict(predictor: Predictor, batch: SceneBatch, k: int, horizon: int) -> tu
 
 def held_futures(futures: Tensor, steps: int) -> Tensor:
     """Futures [..., T, 2] predicted ``steps`` steps ago, as seen now: the positions from ``steps`` steps
-    on, the last ``steps`` of the horizon continued from the last predicted position at the velocity of
-    the last predicted step (standing still for T = 1). ``steps`` = 0 returns ``futures`` itself."""
+    on, the last ``steps`` of the horizon continued from the last predicted position at the prediction's
+    mean velocity over its horizon, ``(S_T - S_1) / (T - 1)`` (standing still for T = 1). Not the last
+    step's: a model whose samples are drawn step by step (the attention decoder's) gives jagged paths
+    whose last step is mostly noise. ``steps`` = 0 returns ``futures`` itself."""
     if steps == 0:
         return futures
     horizon = futures.shape[-2]
     last = futures[..., -1:, :]  # [..., 1, 2]
-    velocity = last - futures[..., -2:-1, :] if horizon > 1 else torch.zeros_like(last)  # [m per step]
+    velocity = (last - futures[..., :1, :]) / max(horizon - 1, 1)  # [..., 1, 2] m per step
     beyond = torch.arange(max(steps - horizon, 0) + 1, steps + 1, dtype=futures.dtype)[:, None]  # [steps] past T
     return torch.cat([futures[..., steps:, :], last + beyond * velocity], dim=-2)
 

@@ -77,13 +77,13 @@ class FuturesLog(IDMPlanner):
         return super().plan_report(inp)
 
 
-def test_held_futures_shift_and_extend_at_the_last_velocity():
-    f = torch.tensor([[0.0, 0.0], [1.0, 0.5], [3.0, 1.0], [6.0, 1.0]])  # [T = 4, 2]
+def test_held_futures_shift_and_extend_at_the_mean_velocity():
+    f = torch.tensor([[0.0, 0.0], [1.0, 0.5], [3.0, 1.0], [6.0, 1.5]])  # [T = 4, 2]: mean velocity (2, 0.5) m/step
     assert held_futures(f, 0) is f
-    assert torch.equal(held_futures(f, 1), torch.tensor([[1.0, 0.5], [3.0, 1.0], [6.0, 1.0], [9.0, 1.0]]))
-    assert torch.equal(held_futures(f, 2), torch.tensor([[3.0, 1.0], [6.0, 1.0], [9.0, 1.0], [12.0, 1.0]]))
-    # older than the horizon: all of it extrapolated from the last predicted step
-    assert torch.equal(held_futures(f, 6), torch.tensor([[15.0, 1.0], [18.0, 1.0], [21.0, 1.0], [24.0, 1.0]]))
+    assert torch.equal(held_futures(f, 1), torch.tensor([[1.0, 0.5], [3.0, 1.0], [6.0, 1.5], [8.0, 2.0]]))
+    assert torch.equal(held_futures(f, 2), torch.tensor([[3.0, 1.0], [6.0, 1.5], [8.0, 2.0], [10.0, 2.5]]))
+    # older than the horizon: all of it extrapolated from the last predicted position
+    assert torch.equal(held_futures(f, 6), torch.tensor([[12.0, 3.0], [14.0, 3.5], [16.0, 4.0], [18.0, 4.5]]))
     assert torch.equal(held_futures(f[None, None, :1], 2), f[None, None, :1])  # T = 1: standing still
 
 
