@@ -8,9 +8,12 @@ of the frontier stage's episode rows):
   intervals), the headline (each arm's collisions minus the reference's at matched mean speed),
   the speed at matched collision rate, the value of foresight (constant velocity minus the
   oracle at matched speed, per oracle K), and the protocol (cruise speeds, episodes, seeds, K,
-  interpolation, bootstrap, the target rule); beside each headline difference, as a secondary
-  column, the fitted linear adjustment's difference for the same arm (``fits``:
-  :func:`capo.report.speed.arm_fits`, the grid's cells at their own operating point);
+  interpolation, bootstrap, the target rule); each comparison names the rule that gave its
+  targets (``Targets``: joint, pairwise or given, :attr:`capo.frontier_stats.Targets.scope`;
+  each table's footnotes give the rules and the arms left without a target); beside each
+  headline difference, as a secondary column, the fitted linear adjustment's difference for
+  the same arm (``fits``: :func:`capo.report.speed.arm_fits`, the grid's cells at their own
+  operating point);
 - :func:`frontier_markdown`, :func:`frontier_latex`, :func:`frontier_csv` (one line per
   comparison), :func:`curves_csv` (one line per curve point), :func:`frontier_json`, and
   :func:`write_frontier_tables` (``frontier.md``, ``.tex``, ``.csv``, ``_curves.csv``, ``.json``);
@@ -46,6 +49,7 @@ from capo.frontier_stats import (
     Targets,
     bootstrap_rule,
     default_target_rule,
+    scope_of,
 )
 from capo.plugin_info import display_info, latex_escape, order_key
 from capo.report.exports import csv_text, json_safe
@@ -126,15 +130,18 @@ def _curves_of(analysis: FrontierAnalysis, scenario: str, planner: str) -> list[
     return sorted(curves, key=lambda c: (order_key(c.arm.objective), c.arm.k))
 
 
-def _matched_lines(results: Sequence[Matched], digits: int = 2) -> tuple[tuple[Cell, ...], ...]:
-    """Per comparison: arm, target, the two values, the difference, dropped replicates, ambiguous ones."""
+def _matched_lines(results: Sequence[Matched], targets: Sequence[Targets], digits: int = 2
+                   ) -> tuple[tuple[Cell, ...], ...]:
+    """Per comparison: arm, target, the two values, the difference, dropped replicates, ambiguous ones, and the
+    rule of its targets (of ``targets``: joint, pairwise or given)."""
     out = []
     for m in results:
         scale, _ = _scale(m.quantity)
         out.append((_arm_cell(m.arm), Cell(_target_text(m)),
                     Cell(estimate_text(m.arm_value, scale, digits)),
                     Cell(estimate_text(m.reference_value, scale, digits)),
-                    Cell(estimate_text(m.diff, scale, digits, signed=True)), _dropped_cell(m), Cell(str(m.ambiguous))))
+                    Cell(estimate_text(m.diff, scale, digits, signed=True)), _dropped_cell(m), Cell(str(m.ambiguous)),
+                    Cell(scope_of(targets, m))))
     return tuple(out)
 
 
@@ -144,23 +151,25 @@ def _matched_header(first: str, value: str, reference: str, unit: str, level: fl
     return (Cell(first), Cell("Matched at", short="At"), Cell(f"{value} ({unit})", tex=f"{value} ({tex_unit})"),
             Cell(f"{reference} ({unit})", tex=f"{latex_escape(reference)} ({tex_unit})"),
             Cell(f"Δ {'pp' if unit == '%' else unit} [{pct}% CI]", tex=f"$\\Delta$ {'pp' if unit == '%' else unit} "
-                 f"[{pct}\\% CI]", short="Δ"), Cell("Dropped"), Cell("Ambiguous", short="Amb."))
+                 f"[{pct}\\% CI]", short="Δ"), Cell("Dropped"), Cell("Ambiguous", short="Amb."), Cell("Targets"))
 
 
 FITTED_HEADER = Cell("Fitted Δ pp ± SE (linear, cells)", tex=r"Fitted $\Delta$ pp $\pm$ SE (linear, cells)",
                      short="Fitted Δ")
 
 
-def _matched_table(title: str, results: Sequence[Matched], first: str, value: str, reference: str, unit: str,
-                   level: float, footnotes: Sequence[str] = (), fitted: Sequence[Cell] | None = None) -> Table:
-    """A comparison table; ``fitted`` (the headline): per comparison the fitted difference, a column after Δ."""
+def _matched_table(title: str, results: Sequence[Matched], targets: Sequence[Targets], first: str, value: str,
+                   reference: str, unit: str, level: float, footnotes: Sequence[str] = (),
+                   fitted: Sequence[Cell] | None = None) -> Table:
+    """A comparison table (``targets``: those the comparisons were made at); ``fitted`` (the headline): per
+    comparison the fitted difference, a column after Δ."""
     outside = tuple(_outside_note(m) for m in results if m.outside)
-    header, lines = _matched_header(first, value, reference, unit, level), _matched_lines(results)
-    compact = (0, 1, 4, 5, 2, 3, 6)
+    header, lines = _matched_header(first, value, reference, unit, level), _matched_lines(results, targets)
+    compact = (0, 1, 4, 5, 2, 3, 6, 7)
     if fitted is not None:
         header = (*header[:5], FITTED_HEADER, *header[5:])
         lines = tuple((*line[:5], f, *line[5:]) for line, f in zip(lines, fitted))
-        compact = (0, 1, 4, 5, 6, 2, 3, 7)
+        compact = (0, 1, 4, 5, 6, 2, 3, 7, 8)
     return Table(title, header, lines, (*footnotes, *outside), compact=compact)
 
 
@@ -211,6 +220,21 @@ def _targets_of(targets: Sequence[Targets], scenario: str, planner: str) -> list
     return [t for t in targets if (t.scenario, t.planner) == (scenario, planner)]
 
 
+def target_notes(targets: Sequence[Targets]) -> list[str]:
+    """The footnotes of one table's targets: each rule, which rule gave whose targets, the arms left without."""
+    out = []
+    for t in targets:
+        reason = t.rule.removeprefix("no target: ")
+        if t.scope != "pairwise":
+            out.append(f"Targets: {t.rule}." if t.speeds else
+                       f"No joint target ({reason}): targets pairwise, each arm with {t.arms[0].label} alone.")
+        elif t.speeds:
+            out.append(f"Targets, pairwise with {t.arms[1].label}: {t.rule}.")
+        else:
+            out.append(f"{t.arms[1].label}: not compared, no pairwise target either ({reason}).")
+    return out
+
+
 def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str, fits: Fits = None) -> tuple[Table, ...]:
     """One planner's headline (per K, with the fitted column from ``fits``), speed at matched rate (per K) and
     value of foresight (per oracle K)."""
@@ -219,30 +243,31 @@ def matched_tables(analysis: FrontierAnalysis, scenario: str, planner: str, fits
     rate = _RATE_LABEL[analysis.quantity]
     out = []
     for k, results in sorted(_group(analysis.headline, scenario, planner).items()):
-        rules = [f"Targets: {t.rule}." for t in _targets_of(analysis.targets, scenario, planner)
-                 if any(a.k == k for a in t.arms)]
+        targets = [t for t in _targets_of(analysis.targets, scenario, planner) if any(a.k == k for a in t.arms)]
+        rules = target_notes(targets)
         fitted = None  # the fit is of collisions only
         if analysis.quantity == "collision":
             fitted = [_fitted_cell(fit_of(fits, m), m.arm.objective) for m in results]
             rules += _fits_note(fits, scenario, planner, k)
         out.append(_matched_table(f"Planner {name}, K = {k}: {rate.lower()} against {ref} at matched mean speed",
-                                  results, "Arm", rate, ref, "%", analysis.level, rules, fitted))
+                                  results, targets, "Arm", rate, ref, "%", analysis.level, rules, fitted))
     for k, results in sorted(_group(analysis.matched_rate, scenario, planner).items()):
         out.append(_matched_table(f"Planner {name}, K = {k}: mean speed against {ref} at matched "
                                   f"{analysis.quantity} rate (that of {ref}'s mean curve at each target speed)",
-                                  results, "Arm", "Speed", ref, "m/s", analysis.level))
+                                  results, analysis.targets, "Arm", "Speed", ref, "m/s", analysis.level))
     results = [m for ms in _group(analysis.foresight, scenario, planner).values() for m in ms]
     if results:
         perfect = display_info(analysis.perfect).label
-        lines = _matched_lines(results)
+        lines = _matched_lines(results, analysis.foresight_targets)
         # The arm column names the oracle's K: the row is "constant velocity − the oracle at K".
         lines = tuple((Cell(f"{perfect}, K = {m.reference.k}", tex=f"{display_info(analysis.perfect).latex}, "
                             f"$K = {m.reference.k}$"), *line[1:]) for m, line in zip(results, lines))
-        rules = [f"Targets: {t.rule}." for t in _targets_of(analysis.foresight_targets, scenario, planner)]
+        rules = target_notes(_targets_of(analysis.foresight_targets, scenario, planner))
         header = _matched_header("Oracle", display_info(analysis.model).label, perfect, "%", analysis.level)
         out.append(Table(f"Planner {name}: value of foresight, {display_info(analysis.model).label} − {perfect} "
                          f"{rate.lower()} at matched mean speed", header, lines,
-                         (*rules, *(_outside_note(m) for m in results if m.outside)), compact=(0, 1, 4, 5, 2, 3, 6)))
+                         (*rules, *(_outside_note(m) for m in results if m.outside)),
+                         compact=(0, 1, 4, 5, 2, 3, 6, 7)))
     return tuple(out)
 
 
@@ -291,7 +316,9 @@ def frontier_sections(analysis: FrontierAnalysis, fits: Fits = None) -> Frontier
 MATCHED_NOTE = ("Δ: arm − reference at the matched value, per bootstrap replicate on the same resampled seeds and "
                 "episodes; Dropped: replicates left out because a target fell outside a resampled curve (of all "
                 "replicates); Ambiguous: replicates in which a curve crosses the target more than once with "
-                "different values (the first crossing is used).")
+                "different values (the first crossing is used); Targets: the rule that gave the comparison's target "
+                "speeds: joint (inside the curves of every compared arm and the reference), pairwise (of the arm and "
+                "the reference alone, where the joint range is empty) or given.")
 
 
 def fitted_note(analysis: FrontierAnalysis) -> tuple[str, ...]:
@@ -304,8 +331,8 @@ def frontier_markdown(analysis: FrontierAnalysis, fits: Fits = None) -> str:
     s = frontier_sections(analysis, fits)
     parts = ["## Matched speed: the safety–speed frontier", md_table(s.protocol, heading=False), MATCHED_NOTE,
              *fitted_note(analysis)]
-    parts += [md_table(t) for t in s.matched] or ["No matched comparison (no arm measured at two cruise speeds "
-                                                   "beside its reference)."]
+    parts += [md_table(t) for t in s.matched] or ["No matched comparison (no arm's curve shares a speed range with "
+                                                   "its reference's; the notes say why)."]
     parts += [md_table(t) for t in s.curves]
     if s.notes:
         parts.append("#### Frontier notes\n\n" + "\n".join(f"- {n}" for n in s.notes))
@@ -337,14 +364,16 @@ def _fitted_fields(fit: SpeedFit | None, objective: str) -> dict[str, Any]:
             "fitted_cells": fit.cells if fit else None, "fitted_dof": fit.dof if fit else None}
 
 
-def matched_record(section: str, m: Matched, fit: SpeedFit | None = None) -> dict[str, Any]:
+def matched_record(section: str, m: Matched, fit: SpeedFit | None = None, scope: str = "unknown") -> dict[str, Any]:
     """One comparison in printed units: rates in %, their differences in pp, speeds in m/s; ``fitted_*``: the
-    fitted linear adjustment's difference for the same arm (:func:`fit_of`; NaN / None without one)."""
+    fitted linear adjustment's difference for the same arm (:func:`fit_of`; NaN / None without one);
+    ``target_scope``: the rule of its targets (joint, pairwise or given; :func:`capo.frontier_stats.scope_of`)."""
     scale, unit = _scale(m.quantity)
     target_scale, target_unit = _scale(m.given)
     return {"section": section, "scenario": m.arm.scenario, "planner": m.arm.planner, "objective": m.arm.objective,
             "k": m.arm.k, "reference": m.reference.objective, "reference_k": m.reference.k, "given": m.given,
-            "target": target_scale * m.target, "target_unit": target_unit, "quantity": m.quantity,
+            "target": target_scale * m.target, "target_unit": target_unit, "target_scope": scope,
+            "quantity": m.quantity,
             "unit": unit, "diff_unit": "pp" if unit == "%" else unit,
             **_estimate_fields("value", m.arm_value, scale), **_estimate_fields("reference_value", m.reference_value,
                                                                                  scale),
@@ -354,8 +383,10 @@ def matched_record(section: str, m: Matched, fit: SpeedFit | None = None) -> dic
 
 
 def _matched_records(analysis: FrontierAnalysis, fits: Fits) -> list[dict[str, Any]]:
-    return [matched_record(name, m, fit_of(fits, m)) for name, results in zip(
-        MATCHED_SECTIONS, (analysis.headline, analysis.matched_rate, analysis.foresight)) for m in results]
+    sections = zip(MATCHED_SECTIONS, (analysis.headline, analysis.matched_rate, analysis.foresight),
+                   (analysis.targets, analysis.targets, analysis.foresight_targets))
+    return [matched_record(name, m, fit_of(fits, m), scope_of(targets, m)) for name, results, targets in sections
+            for m in results]
 
 
 def curve_records(analysis: FrontierAnalysis) -> list[dict[str, Any]]:
@@ -389,7 +420,8 @@ def frontier_json(analysis: FrontierAnalysis, fits: Fits = None) -> dict[str, An
     """A JSON-ready dict (NaN as None): settings, rules, targets, every comparison (the headline's with the
     fitted linear adjustment from ``fits``) and curve, notes."""
     targets = {name: [{"scenario": t.scenario, "planner": t.planner, "arms": [a.label for a in t.arms],
-                       "speeds": list(t.speeds), "low": t.low, "high": t.high, "rule": t.rule} for t in ts]
+                       "speeds": list(t.speeds), "low": t.low, "high": t.high, "rule": t.rule, "scope": t.scope}
+                      for t in ts]
                for name, ts in (("matched_speed", analysis.targets), ("foresight", analysis.foresight_targets))}
     records = _matched_records(analysis, fits)
     return json_safe({"reference": analysis.reference, "model": analysis.model, "perfect": analysis.perfect,

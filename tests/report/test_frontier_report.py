@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from rich.console import Console
-from test_frontier_stats import CRUISE, E, arm_rows, cf_rate, nll_rate, scene
+from test_frontier_stats import CRUISE, E, apart, arm_rows, cf_rate, nll_rate, scene
 
 from capo.frontier_stats import FrontierAnalysis, analyse_frontier
 from capo.report import Report, build_report, to_json, to_latex, to_markdown, to_terminal, write_tables
@@ -47,7 +47,7 @@ def test_markdown_has_the_protocol_the_headline_and_what_was_left_out(analysis: 
     rows = [line for line in md.splitlines() if line.startswith("| R2P2 Weight_pik, K = 1 | 1")]
     assert [r.split(" | ")[1] for r in rows[:2]] == ["12.00 m/s", "13.60 m/s"]
     assert rows[0].split(" | ")[4].startswith("-1.50 [") and rows[1].split(" | ")[4].startswith("-2.30 [")
-    assert rows[0].endswith("| 0 / 200 | 0 |")
+    assert rows[0].endswith("| 0 / 200 | 0 | joint |")  # the targets inside every compared arm's curves
     # The speed at nll's 5.6 %: past cf_max's curve, said so under the table, not extrapolated.
     assert "| R2P2 Weight_pik, K = 1 | 5.60 % collision | n/a |" in md
     assert ("*cf_max (K = 1) at 5.60 % collision: outside the curve of cf_max (mean curve: below that rate "
@@ -252,3 +252,70 @@ def test_speed_at_matched_collision_rate_is_in_every_format(tmp_path: Path) -> N
     assert rate[0]["target"] == pytest.approx(4.0) and rate[0]["diff"] == pytest.approx(3.0)
     assert [r["section"] for r in csv.DictReader(io.StringIO(frontier_csv(report.frontier)))].count(
         "matched_rate") == len(rate) == 2
+
+
+# -- which rule gave each comparison's targets --------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def pairwise() -> FrontierAnalysis:
+    """cf_max and grad_pred overlap nll's curve, slow (5-7 m/s) does not: no joint target, pairwise ones."""
+    return analyse_frontier(apart(), resamples=100)
+
+
+def test_markdown_and_latex_name_the_rule_of_each_comparison_s_targets(pairwise: FrontierAnalysis) -> None:
+    md = frontier_markdown(pairwise)
+    head = md.split("#### Planner idm, K = 1: collisions against R2P2 Gain_y at matched mean speed")[1]
+    head = head.split("####")[0]
+    lines = [line.strip("| ").split(" | ") for line in head.splitlines() if line.startswith("| R2P2 Weight")]
+    assert "| Ambiguous | Targets |" in head
+    # Per arm its own pair's targets (cf_max: 12 and 13.6 m/s, grad_pred: 12 and 13.7 m/s), each marked pairwise.
+    assert [(r[0], r[1], r[4][:5], r[-1]) for r in lines] == [
+        ("R2P2 Weight_pik, K = 1", "12.00 m/s", "-1.50", "pairwise"),
+        ("R2P2 Weight_pik, K = 1", "13.60 m/s", "-2.30", "pairwise"),
+        ("R2P2 Weight_grad-yhat, K = 1", "12.00 m/s", "-1.00", "pairwise"),
+        ("R2P2 Weight_grad-yhat, K = 1", "13.70 m/s", "+0.70", "pairwise")]
+    assert "*No joint target (the seed curves share no mean speed (highest lowest 11.00 m/s > lowest highest " \
+           "7.00 m/s)): targets pairwise, each arm with nll (K = 1) alone.*" in head
+    assert "*Targets, pairwise with grad_pred (K = 1): common range 11.00-14.00 m/s (every seed curve of nll " \
+           "(K = 1), grad_pred (K = 1)), inner 11.30-13.70 m/s" in head
+    assert "*slow (K = 1): not compared, no pairwise target either (the seed curves share no mean speed" in head
+    assert ("- idm K = 1: slow (K = 1) not compared at matched speed, no pairwise target either; measured: nll "
+            "(K = 1) 10.00-14.00 m/s, slow (K = 1) 5.00-7.00 m/s (no common speed).") in md
+    rate = md.split("at matched collision rate")[1].split("####")[0]
+    assert [line.rstrip().endswith("| pairwise |") for line in rate.splitlines() if line.startswith("| R2P2")] == \
+        [True] * 4
+    tex = frontier_latex(pairwise)
+    assert " & Targets " in tex and tex.count("& pairwise") == len(pairwise.headline) + len(pairwise.matched_rate)
+    assert "% note: idm K = 1: slow (K = 1) not compared at matched speed" in tex
+
+
+def test_csv_and_json_carry_the_target_scope(pairwise: FrontierAnalysis, analysis: FrontierAnalysis) -> None:
+    rows = list(csv.DictReader(io.StringIO(frontier_csv(pairwise))))
+    assert {(r["section"], r["target_scope"]) for r in rows} == {("matched_speed", "pairwise"),
+                                                                 ("matched_rate", "pairwise"), ("foresight", "joint")}
+    data = json.loads(json.dumps(frontier_json(pairwise), allow_nan=False))
+    targets = data["targets"]["matched_speed"]
+    assert [(t["scope"], t["arms"], t["speeds"]) for t in targets] == [
+        ("joint", ["nll (K = 1)", "cf_max (K = 1)", "grad_pred (K = 1)", "slow (K = 1)"], []),
+        ("pairwise", ["nll (K = 1)", "cf_max (K = 1)"], [pytest.approx(12.0), pytest.approx(13.6)]),
+        ("pairwise", ["nll (K = 1)", "grad_pred (K = 1)"], [pytest.approx(12.0), pytest.approx(13.7)]),
+        ("pairwise", ["nll (K = 1)", "slow (K = 1)"], [])]
+    assert [(r["objective"], r["target"], r["target_scope"]) for r in data["matched_speed"]] == [
+        ("cf_max", pytest.approx(12.0), "pairwise"), ("cf_max", pytest.approx(13.6), "pairwise"),
+        ("grad_pred", pytest.approx(12.0), "pairwise"), ("grad_pred", pytest.approx(13.7), "pairwise")]
+    # Where the joint rule has targets, every comparison is at them.
+    joint = json.loads(json.dumps(frontier_json(analysis), allow_nan=False))
+    assert [t["scope"] for t in joint["targets"]["matched_speed"]] == ["joint"]
+    assert {r["target_scope"] for s in ("matched_speed", "matched_rate", "foresight") for r in joint[s]} == {"joint"}
+
+
+def test_the_terminal_names_the_rule_and_the_arm_left_out() -> None:
+    report = build_report([dict(r, scenario="jaywalk", planner="idm", objective=o, seed=s)
+                           for (o, s), cell in KNOWN.items() for r in _cell_rows(*cell)],
+                          frontier_rows=apart(), resamples=50)
+    terminal = _terminal(report)
+    assert "Targets, pairwise with grad_pred (K = 1)" in terminal
+    assert "slow (K = 1): not compared, no pairwise target either" in terminal
+    head = terminal.split("collisions against R2P2 Gain_y at matched mean speed")[1].split("mean speed against")[0]
+    assert head.count("pairwise │") == len(report.frontier.headline) == 4
+
