@@ -220,13 +220,26 @@ def cmd_table(args: argparse.Namespace) -> int:
     from capo.grid import report_grid
 
     _require_store(Path(args.dir))
-    if args.reference is not None:
+    objectives = None if args.frontier_objectives is None else [
+        o.strip() for o in args.frontier_objectives.split(",") if o.strip()]
+    named = [("--reference", args.reference)] if args.reference is not None else []
+    named += [("--frontier-objectives", o) for o in objectives or ()]
+    if named:
         from capo.registry import OBJECTIVES, PREDICTORS
 
         known = sorted(set(OBJECTIVES.names()) | set(PREDICTORS.names()))
-        if args.reference not in known:
-            raise ValueError(f"unknown --reference {args.reference!r}; known: {', '.join(known)}")
+        for option, name in named:
+            if name not in known:
+                raise ValueError(f"unknown {option} {name!r}; known: {', '.join(known)}")
+    if objectives is not None and not objectives:
+        raise ValueError("--frontier-objectives needs at least one objective")
     report = report_grid(Path(args.dir), reference=args.reference)
+    if objectives is not None and report.frontier is not None:  # the matched-speed section of these arms only
+        from capo.report.model import with_frontier
+        from capo.store import ResultStore
+
+        with ResultStore(Path(args.dir) / "results.sqlite", read_only=True) as store:
+            report = with_frontier(report, store.frontier_episodes(), objectives)
     render = {"md": rp.to_markdown, "latex": rp.to_latex, "csv": rp.to_csv,
               "json": lambda r: json.dumps(rp.to_json(r), indent=2)}[args.format]
     print(render(report))
@@ -510,6 +523,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="md", choices=["md", "latex", "csv", "json"])
     p.add_argument("--reference", default=None,
                    help="objective every other row is paired against (default nll; e.g. attention for Weight_alpha)")
+    p.add_argument("--frontier-objectives", default=None, metavar="OBJ[,OBJ...]",
+                   help="compare only these objectives with the reference at matched speed (comma-separated, e.g. "
+                        "cf_max,grad_pred; default: every trained objective). The target speeds lie inside every "
+                        "compared arm's curves (joint), or where those share no speed range, inside each arm's and "
+                        "the reference's (pairwise); naming fewer arms can give joint targets")
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("plot", help="write PNG figures of a results directory")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from capo.plugin_info import DisplayInfo, display_info, order_key
@@ -290,8 +290,11 @@ def build_report(source: Any, *, runs: Iterable[Mapping[str, Any]] | None = None
 
 
 def _frontier(source: Any, rows: Iterable[Mapping[str, Any]] | None, scenario: str | None, reference: str,
-              resamples: int, level: float, seed: int) -> Any:
-    """The frontier analysis of ``rows`` (a store's frontier rows when None); None without any."""
+              resamples: int, level: float, seed: int, objectives: Sequence[str] | None = None) -> Any:
+    """The frontier analysis of ``rows`` (a store's frontier rows when None); None without any.
+
+    ``objectives``: the arms compared with the reference (None: every trained one).
+    """
     if rows is None:
         reader = getattr(source, "frontier_episodes", None)
         rows = reader() if callable(reader) else ()
@@ -300,7 +303,18 @@ def _frontier(source: Any, rows: Iterable[Mapping[str, Any]] | None, scenario: s
         return None
     from capo.frontier_stats import analyse_frontier
 
-    return analyse_frontier(rows, reference=reference, resamples=resamples, seed=seed, level=level)
+    return analyse_frontier(rows, reference=reference, objectives=objectives, resamples=resamples, seed=seed,
+                            level=level)
+
+
+def with_frontier(report: Report, rows: Iterable[Mapping[str, Any]], objectives: Sequence[str] | None = None
+                  ) -> Report:
+    """``report`` with its matched-speed section analysed anew from the frontier ``rows``, comparing only
+    ``objectives`` with the report's reference (None: every trained objective), at the report's bootstrap
+    settings; the fitted column (``frontier_fits``, per arm) stands. E.g. ``capo table --frontier-objectives``."""
+    frontier = _frontier(None, rows, None, report.reference, report.resamples, report.level, report.bootstrap_seed,
+                         objectives)
+    return replace(report, frontier=frontier)
 
 
 def _pair_planner(planner: str, by_obj: Mapping[str, Sequence[Mapping[str, Any]]], kinds: Mapping[str, str],

@@ -319,3 +319,32 @@ def test_the_terminal_names_the_rule_and_the_arm_left_out() -> None:
     head = terminal.split("collisions against R2P2 Gain_y at matched mean speed")[1].split("mean speed against")[0]
     assert head.count("pairwise │") == len(report.frontier.headline) == 4
 
+
+def test_capo_table_compares_only_the_named_frontier_objectives(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                                ) -> None:
+    from capo.cli import main
+
+    # cf_mean drives at 5-7 m/s, below nll's curve: with it no joint target; without it, joint ones.
+    rows = [dict(r, objective="cf_mean", cell_hash=r["cell_hash"].replace("slow", "cf_mean")) if r["objective"] ==
+            "slow" else r for r in apart()]
+    cells = {**KNOWN, **{(o, s): (12.0 + s, 3.0) for o in ("grad_pred", "cf_mean") for s in range(3)}}
+    _store(tmp_path, cells, rows)
+
+    def frontier(*extra: str) -> dict[str, Any]:
+        assert main(["table", str(tmp_path), "--format", "json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)["frontier"]
+
+    every = frontier()
+    assert [t["scope"] for t in every["targets"]["matched_speed"]] == ["joint", "pairwise", "pairwise", "pairwise"]
+    named = frontier("--frontier-objectives", "cf_max, grad_pred")
+    (t,) = named["targets"]["matched_speed"]
+    assert (t["scope"], t["arms"]) == ("joint", ["nll (K = 1)", "cf_max (K = 1)", "grad_pred (K = 1)"])
+    assert t["speeds"] == [pytest.approx(12.0), pytest.approx(13.7)]  # the three share 11-14 m/s
+    assert {(r["objective"], r["target_scope"]) for r in named["matched_speed"]} == {("cf_max", "joint"),
+                                                                                     ("grad_pred", "joint")}
+    only = frontier("--frontier-objectives", "cf_max")
+    assert {r["objective"] for r in only["matched_speed"]} == {"cf_max"}
+    assert [r["diff"] for r in only["matched_speed"]] == [r["diff"] for r in every["matched_speed"]
+                                                          if r["objective"] == "cf_max"]  # the same pair
+    assert main(["table", str(tmp_path), "--frontier-objectives", "cf_mx"]) == 2
+    assert "unknown --frontier-objectives 'cf_mx'" in capsys.readouterr().err
