@@ -151,12 +151,13 @@ def test_fast_sampling_leaves_every_row_bit_identical(kind, planner, k):
     torch.set_num_threads(1)
     checkpoint = next((Path(__file__).resolve().parents[1] / "results/paper/checkpoints").glob(
         f"idm-{kind}-s0-*.safetensors"))
-    model = load_predictor(checkpoint, scenario=CFG)
+    cfg = jaywalk_config("test", version=1, max_time=8.0)  # the committed checkpoints' world
+    model = load_predictor(checkpoint, scenario=cfg)
     seeds = episode_seeds(4, 4)
     model.fast_sampling = False
-    reference = [_results(r) for r in run_episodes(CFG, make_planner(planner), model, seeds, k)]
+    reference = [_results(r) for r in run_episodes(cfg, make_planner(planner), model, seeds, k)]
     model.fast_sampling = True
-    fast = [_results(r) for r in run_episodes(CFG, make_planner(planner), model, seeds, k)]
+    fast = [_results(r) for r in run_episodes(cfg, make_planner(planner), model, seeds, k)]
     assert all(math.isfinite(r["ade"]) for r in reference)  # the model's samples were scored
     for want, got in zip(reference, fast, strict=True):
         for key in want:

@@ -44,11 +44,11 @@ def test_hung_and_dying_plugins_fail_their_cells_only(hostile_env, tmp_path, exe
     sleeper, killer = runs["hostile_sleeper"], runs["hostile_killer"]
     assert sleeper["status"] == killer["status"] == "failed"
     assert sleeper["error"].splitlines()[-1] == (
-        "the eval stage of planner 'hostile_sleeper', predictor 'constant_velocity', scenario 'jaywalk' ran past "
+        "the eval stage of planner 'hostile_sleeper', predictor 'constant_velocity', scenario 'jaywalk@2' ran past "
         f"the grid's time limit of {LIMIT_S} s (cell_timeout_s); its worker process was killed")
     last = killer["error"].splitlines()[-1]
     assert last.startswith("the eval stage of planner 'hostile_killer', predictor 'constant_velocity', "
-                           "scenario 'jaywalk' lost its"), last
+                           "scenario 'jaywalk@2' lost its"), last
     assert "worker process" in last and (executor == "ray" or "SIGKILL" in last)
     assert "failed: hostile_killer/constant_velocity/s0: the eval stage" in first.stdout
 
@@ -70,5 +70,5 @@ def test_a_collection_that_dies_fails_the_cells_that_need_it(hostile_env, tmp_pa
     assert sorted(r["objective"] for r in runs) == ["cf_max", "nll"]
     for r in runs:
         assert r["status"] == "failed"
-        assert r["error"].startswith("the collect stage of planner 'hostile_killer', scenario 'jaywalk' lost its "
+        assert r["error"].startswith("the collect stage of planner 'hostile_killer', scenario 'jaywalk@2' lost its "
                                      "worker process, which was killed by SIGKILL"), r["error"]

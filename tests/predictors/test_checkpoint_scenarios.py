@@ -112,6 +112,9 @@ def test_committed_checkpoints_name_no_scenario_and_load_as_jaywalk_v1():
     for rel in ("results/paper/checkpoints", "results/paper-cached/checkpoints", "results/paper/pretrained"):
         sidecar = sorted((ROOT / rel).glob("*.json"))[0]
         assert "name" not in json.loads(sidecar.read_text())["scenario"]
-        model = load_predictor(sidecar.with_suffix(".safetensors"), scenario=jaywalk_config("test"))
+        model = load_predictor(sidecar.with_suffix(".safetensors"), scenario=jaywalk_config("test", version=1))
         assert type(model.scenario) is JaywalkConfig and model.scenario.split == "train"
         assert model.scenario == JaywalkConfig()
+        # ... and refuse the default world, version 2, unless asked
+        with pytest.raises(CheckpointError, match="version 1 vs 2"):
+            load_predictor(sidecar.with_suffix(".safetensors"), scenario=jaywalk_config("test"))

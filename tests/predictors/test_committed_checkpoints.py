@@ -43,6 +43,12 @@ def _same(name: str, got: torch.Tensor, ref: dict[str, torch.Tensor]) -> None:
     assert torch.equal(got, want), f"{name}: max |diff| {(got - want).abs().max().item():.3g}"
 
 
+def _close(name: str, got: torch.Tensor, ref: dict[str, torch.Tensor], atol: float) -> None:
+    want = ref[name]
+    assert got.shape == want.shape, name
+    assert torch.allclose(got, want, rtol=0.0, atol=atol), f"{name}: max |diff| {(got - want).abs().max().item():.3g}"
+
+
 def test_r2p2_checkpoint_outputs_are_bit_identical(reference):
     ref, meta = reference
     model = load_predictor(ROOT / meta["r2p2"])
@@ -50,8 +56,13 @@ def test_r2p2_checkpoint_outputs_are_bit_identical(reference):
     with torch.no_grad():
         _same("r2p2.log_prob", model.log_prob(batch), ref)
         torch.manual_seed(0)
-        _same("r2p2.sample_rng", model.sample(batch, 3), ref)
-        _same("r2p2.sample_crn", model.sample(closed, 3), ref)
+        # R2P2's samples go through torch's vectorised transcendental kernels, whose code differs by
+        # CPU: on an AMD EPYC (AVX-512) they differ from the reference by one float32 ulp of a
+        # position (7.6e-6 m at 92 m), also at the commit that passed CI on another machine. So
+        # samples are compared at 1e-4 m; on one machine every path is bit for bit
+        # (tests/test_evaluate.py, tests/predictors/test_native_kernels.py).
+        _close("r2p2.sample_rng", model.sample(batch, 3), ref, atol=1e-4)
+        _close("r2p2.sample_crn", model.sample(closed, 3), ref, atol=1e-4)
     torch.manual_seed(1)
     samples, logq = model.sample_with_log_prob(batch, 2)  # under autograd: the road_features path
     _same("r2p2.grad_sample", samples.detach(), ref)

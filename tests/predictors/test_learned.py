@@ -248,7 +248,10 @@ def test_attention_sample_is_forward_agent_dist(batch: SceneBatch) -> None:
     with torch.no_grad():
         out = model(keyed)
         full = rsample_mixture(out.agent_dist, 5, keyed) + out.agent_origin[:, :, None, None]
-        assert torch.equal(model.sample(keyed, 5)[m], full[m])
+        # equal up to float32 rounding: on one thread ``sample`` runs the compiled kernels
+        # (capo.predictors.native), whose product chains match torch's one-thread sgemm on the CPUs
+        # measured but not on every CPU (an AMD EPYC differs by an ulp); the draws are the same draws
+        assert torch.allclose(model.sample(keyed, 5)[m], full[m], rtol=0.0, atol=1e-5)
 
 
 # --- R2P2 ----------------------------------------------------------------------------

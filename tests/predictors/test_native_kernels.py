@@ -40,7 +40,7 @@ def one_thread() -> Iterator[None]:
 
 def closed_loop_batches(episodes: int, steps: int, every: int = 15) -> list[SceneBatch]:
     """What run_episodes feeds a predictor: test episodes of jaywalk (the ego coasting), every ``every`` steps."""
-    cfg = scenario_config("jaywalk", "test")
+    cfg = scenario_config("jaywalk@1", "test")  # the committed checkpoints' world
     seeds = episode_seeds(3, episodes)
     sim, road, keys = cfg.simulation(seeds), road_spec(cfg), torch.as_tensor(seeds)
     batches = []
@@ -221,8 +221,8 @@ def test_compiled_hash_draws_torch_hash_noise(k: int) -> None:
 @pytest.mark.parametrize("kind", ["nll", "attention"])
 @pytest.mark.parametrize("k", [1, 5])
 def test_fast_sampling_draws_the_reference_samples(kind: str, k: int, one_thread: None) -> None:
-    model = load_predictor(next(CHECKPOINTS.glob(f"idm-{kind}-s0-*.safetensors")), scenario=scenario_config("jaywalk",
-                                                                                                           "test"))
+    model = load_predictor(next(CHECKPOINTS.glob(f"idm-{kind}-s0-*.safetensors")), scenario=scenario_config("jaywalk@1",
+                                                                                                             "test"))
     with torch.no_grad():
         for batch in closed_loop_batches(episodes=8, steps=4):
             model.fast_sampling = False

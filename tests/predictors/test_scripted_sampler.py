@@ -64,7 +64,7 @@ def _same_rows(a: list[dict], b: list[dict]) -> None:
 @pytest.mark.parametrize("planner", ["idm", "stopper"])
 def test_closed_loop_rows_are_bit_identical_with_the_scripted_decoder(planner: str) -> None:
     torch.set_num_threads(1)
-    cfg = scenario_config("jaywalk", "test")
+    cfg = scenario_config("jaywalk@1", "test")  # the committed checkpoint's world
     model = load_predictor(CHECKPOINT, scenario=cfg)
     model.fast_sampling = False  # the decoders compared here, not the compiled kernels (test_native_kernels.py)
     seeds = episode_seeds(5, 10)

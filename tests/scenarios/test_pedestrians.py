@@ -9,7 +9,7 @@ import torch
 from scenarios.jaywalk import COLLISION, CROSS_MODE, JaywalkSim, PedestrianState, jaywalk_config, sample_futures, step
 from scenarios.noise import CounterNoise, GeneratorNoise
 
-CFG = jaywalk_config("train")
+CFG = jaywalk_config("train", version=1)  # version 1's pedestrian model (version 2: test_jaywalk_v2.py)
 GEO = CFG.geometry
 
 
@@ -78,8 +78,9 @@ def test_test_configuration_crosses_more():
             count += int(((sim.peds.mode == CROSS_MODE) & (before != CROSS_MODE)).sum())
         return count
 
-    assert jaywalk_config("test").pedestrians.cross_rate > CFG.pedestrians.cross_rate
-    assert crossings(jaywalk_config("test")) > 1.5 * crossings(CFG)
+    assert jaywalk_config("test", version=1).pedestrians.cross_rate > CFG.pedestrians.cross_rate
+    assert crossings(jaywalk_config("test", version=1)) > 1.5 * crossings(CFG)
+    assert crossings(jaywalk_config("test")) > 1.5 * crossings(jaywalk_config("train"))  # version 2 too
 
 
 def test_collision_geometry():
