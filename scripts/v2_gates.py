@@ -1,0 +1,118 @@
+"""The gates of jaywalk version 2 (issue 22) from the frontier points of results/calibration/v2/run.sh.
+
+    python scripts/v2_gates.py [results/calibration/v2] [--markdown]
+
+Reads every ``<planner>-<predictor>-k<K>-s<seed>-c<cruise>.json`` (one ``capo frontier --json``
+point each), pools the evaluation seeds per (planner, predictor, K, cruise speed) and prints:
+
+- each reference's curve: mean speed, collision rate with its Wilson 95 % interval, success, timeouts;
+- gate 1: the oracle at K = 1 at the road's limit (the default cruise speed): success >= 95 %,
+  collisions <= 1.5 %;
+- gate 2, the value of foresight: at matched mean speeds 10, 11, ..., 16 m/s (each curve
+  interpolated linearly between its measured points, never extrapolated), constant velocity's
+  collision rate against the oracle's at K = 5 (>= 3x and >= 3 pp) and at K = 1 (>= 2x).
+  A speed outside either curve's measured range is reported as such, not as a pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+from collections import defaultdict
+from pathlib import Path
+
+NAME = re.compile(r"^(?P<planner>[a-z_]+)-(?P<predictor>[a-z_]+)-k(?P<k>\d+)-s(?P<seed>\d+)-c(?P<cruise>[\d.]+)\.json$")
+TARGETS = [10.0, 11.0, 12.0, 13.0, 14.0, 15.0, 16.0]  # [m/s] matched mean speeds of gate 2
+LIMIT = 20.1168  # [m/s] the road's limit, the default cruise speed
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return math.nan, math.nan
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def load(root: Path) -> dict[tuple[str, str, int], dict[float, dict[str, float]]]:
+    """(planner, predictor, K) -> cruise speed -> pooled point (speed, collisions, episodes, ...)."""
+    pooled: dict[tuple[str, str, int], dict[float, dict[str, float]]] = defaultdict(dict)
+    for path in sorted(root.glob("*.json")):
+        m = NAME.match(path.name)
+        if not m:
+            continue
+        (point,) = json.loads(path.read_text())
+        key = (m["planner"], m["predictor"], int(m["k"]))
+        cruise = float(m["cruise"])
+        acc = pooled[key].setdefault(cruise, {"speed_sum": 0.0, "collisions": 0, "timeouts": 0, "successes": 0.0,
+                                              "episodes": 0, "seeds": 0})
+        n = int(point["episodes"])
+        acc["speed_sum"] += float(point["speed"]) * n
+        acc["collisions"] += int(point["collisions"])
+        acc["timeouts"] += int(point["timeouts"])
+        acc["successes"] += float(point["success_rate"]) / 100 * n
+        acc["episodes"] += n
+        acc["seeds"] += 1
+    return pooled
+
+
+def curve(points: dict[float, dict[str, float]]) -> list[tuple[float, float]]:
+    """(mean speed, collision rate) in cruise-speed order."""
+    return [(p["speed_sum"] / p["episodes"], p["collisions"] / p["episodes"]) for _, p in sorted(points.items())]
+
+
+def at_speed(c: list[tuple[float, float]], target: float) -> float:
+    """The collision rate at mean speed ``target`` on the first segment that brackets it; NaN outside."""
+    for (x0, y0), (x1, y1) in zip(c, c[1:]):
+        lo, hi = min(x0, x1), max(x0, x1)
+        if lo <= target <= hi:
+            return y0 if hi == lo else y0 + (y1 - y0) * (target - x0) / (x1 - x0)
+    return math.nan
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", nargs="?", default="results/calibration/v2")
+    args = ap.parse_args()
+    data = load(Path(args.root))
+    planners = sorted({p for p, _, _ in data})
+    print("| planner | predictor | cruise m/s | seeds | episodes | mean speed m/s | collisions [95 % CI] | success | timeouts |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for key in sorted(data):
+        for cruise, p in sorted(data[key].items()):
+            n = p["episodes"]
+            lo, hi = wilson(p["collisions"], n)
+            print(f"| {key[0]} | {key[1]} K={key[2]} | {cruise:.1f} | {p['seeds']} | {n} | {p['speed_sum'] / n:.2f} | "
+                  f"{100 * p['collisions'] / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * p['successes'] / n:.1f} % | "
+                  f"{100 * p['timeouts'] / n:.1f} % |")
+    print()
+    for planner in planners:
+        o1 = data.get((planner, "oracle", 1), {}).get(LIMIT)
+        if o1:
+            n = o1["episodes"]
+            ok = o1["successes"] / n >= 0.95 and o1["collisions"] / n <= 0.015
+            print(f"{planner}: gate 1, oracle K=1 at the limit: success {100 * o1['successes'] / n:.1f} %, collisions "
+                  f"{100 * o1['collisions'] / n:.2f} % ({n} episodes): {'met' if ok else 'MISSED'}")
+        cv = curve(data.get((planner, "constant_velocity", 1), {}))
+        for k, ratio, gap in ((5, 3.0, 0.03), (1, 2.0, None)):
+            oc = curve(data.get((planner, "oracle", k), {}))
+            if not cv or not oc:
+                continue
+            parts = []
+            for t in TARGETS:
+                a, b = at_speed(cv, t), at_speed(oc, t)
+                if math.isnan(a) or math.isnan(b):
+                    parts.append(f"{t:.0f}: outside")
+                    continue
+                passed = a >= ratio * b and (gap is None or a - b >= gap)
+                parts.append(f"{t:.0f}: {100 * a:.1f} vs {100 * b:.1f} % {'ok' if passed else 'MISS'}")
+            print(f"{planner}: gate 2, CV vs oracle K={k} (>= {ratio:g}x{'' if gap is None else ' and >= 3 pp'}): "
+                  + "; ".join(parts))
+
+
+if __name__ == "__main__":
+    main()
