@@ -59,7 +59,7 @@ def cmd_frontier(args: argparse.Namespace) -> int:
     from capo.progress import bar
     from capo.scenarios import scenario_config
 
-    _require_positive(episodes=args.episodes, k=args.k)
+    _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
     speeds = [None] if args.cruise is None else parse_cruise_speeds(args.cruise)
     cfg = scenario_config(args.scenario, args.split)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed)
@@ -67,7 +67,7 @@ def cmd_frontier(args: argparse.Namespace) -> int:
     with bar(f"frontier {args.planner}/{Path(args.predictor).name}", args.episodes * len(speeds),
              quiet=args.json) as progress:
         points = measure_frontier(cfg, args.planner, predictor, k, speeds, args.episodes, args.seed,
-                                  on_episode_done=progress.advancer("main"))
+                                  on_episode_done=progress.advancer("main"), predict_every=args.predict_every)
     if args.json:
         print(json.dumps([p.to_json() for p in points], indent=2))
     else:
@@ -452,6 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, help="test episodes per cruise speed, the same at each")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--k", type=int, default=None, help="samples per agent (default: the predictor's default_k)")
+    p.add_argument("--predict-every", type=int, default=1, metavar="STEPS",
+                   help="prediction refresh period of every point (as capo eval's; default 1: every step)")
     p.add_argument("--json", action="store_true", help="print the points as a JSON list")
     _add_common(p)
     p.set_defaults(func=cmd_frontier)

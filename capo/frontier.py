@@ -70,14 +70,16 @@ def _checked(cfg: ScenarioConfig, cruise_speeds: Sequence[float | None]) -> list
 
 def measure_frontier(cfg: ScenarioConfig, planner: str | dict[str, Any], predictor: Predictor, k: int,
                      cruise_speeds: Sequence[float | None], episodes: int, seed: int,
-                     on_episode_done: Callable[[int], None] | None = None) -> list[FrontierPoint]:
+                     on_episode_done: Callable[[int], None] | None = None,
+                     predict_every: int = 1) -> list[FrontierPoint]:
     """Evaluate ``predictor`` (``k`` samples per agent) with ``planner`` at each cruise speed.
 
     ``planner``: a registered name (default options) or a ``{"name", "config"}`` spec
     (``Planner.spec()``). ``cruise_speeds`` [m/s]: each in (0, the road's limit]; ``None``
     runs the road as the scenario gives it, i.e. the rows of ``capo eval``. ``episodes`` test
     episodes of evaluation seed ``seed``, the same list at every speed. Returns one point per
-    speed, in the order given.
+    speed, in the order given. ``predict_every``: the prediction refresh period of every point
+    (``capo.evaluate.run_episodes``; 1, the default, predicts every step).
     """
     from capo.registry import planner_from_spec
 
@@ -90,7 +92,7 @@ def measure_frontier(cfg: ScenarioConfig, planner: str | dict[str, Any], predict
     points = []
     for speed in speeds:
         rows = run_episodes(cfg, planner_from_spec(spec), predictor, seeds, k, on_episode_done=on_episode_done,
-                            cruise_speed=speed)
+                            cruise_speed=speed, predict_every=predict_every)
         s = summarize(rows)
         points.append(FrontierPoint(cruise_speed=limit if speed is None else float(speed), speed=float(s["speed"]),
                                     success_rate=float(s["success_rate"]), collisions=int(s["collisions"]),

@@ -167,8 +167,30 @@ def test_grid_field_enters_the_hash_only_when_not_one():
         assert two[label].to_dict()["eval"]["predict_every"] == 2 and two[label].hash != cell.hash
     with pytest.raises(ConfigError, match="predict_every"):
         load_grid_config("smoke", [*no_frontier, "eval.predict_every=0"])
-    with pytest.raises(ConfigError, match="eval.predict_every.*frontier"):  # its points predict every step
-        load_grid_config("smoke", ["eval.predict_every=2"])
+    load_grid_config("smoke", ["eval.predict_every=2"]).validate()  # with a frontier stage: its points follow
+
+
+def test_frontier_points_use_the_cells_refresh_period():
+    """A frontier point of a cell with predict_every = 2 runs at that period (so the curve's limit point,
+    the cell's own rows, and its other points share it), as capo frontier --predict-every does."""
+    from capo.frontier import measure_frontier
+    from capo.grid.frontier_stage import FrontierTask, frontier_task
+    from capo.scenarios import scenario_config
+
+    cfg = load_grid_config("smoke", ["eval.predict_every=2", "eval.episodes=3", "planners=[\"idm\"]"])
+    cell = next(c for c in cell_configs(cfg) if c.objective == "constant_velocity")
+    test_cfg = scenario_config(cell.scenario, "test")
+    seeds = episode_seeds(cell.eval.seed, 3)
+    result = frontier_task(FrontierTask(cell, 12.0, 1, 3, False), None)
+    assert result.error is None, result.error
+    want = run_episodes(test_cfg, IDMPlanner(), ConstantVelocityPredictor(test_cfg), seeds, 1, cruise_speed=12.0,
+                        predict_every=2)
+    every = run_episodes(test_cfg, IDMPlanner(), ConstantVelocityPredictor(test_cfg), seeds, 1, cruise_speed=12.0)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "planner_ms"} for r in rows]  # noqa: E731
+    assert strip(result.rows) == strip(want) and strip(want) != strip(every)
+    (point,) = measure_frontier(test_cfg, "idm", ConstantVelocityPredictor(test_cfg), 1, [12.0], 3, cell.eval.seed,
+                                predict_every=2)
+    assert point.speed == pytest.approx(sum(r["speed"] for r in want) / 3)
 
 
 def test_capo_eval_predict_every(capsys):

@@ -240,11 +240,6 @@ class GridConfig:
                     registry.get(name)
                 except UnknownNameError as exc:
                     raise ConfigError(f"field {where!r}: {exc}") from None
-        if f.cruise_speeds and self.eval.predict_every != 1:
-            # the stage's points (capo.grid.frontier_stage) predict every step, and the point at the limit
-            # is the cell's own rows: a curve would mix both refresh periods
-            raise ConfigError(f"field 'eval.predict_every': {self.eval.predict_every} with a frontier stage "
-                              "(frontier.cruise_speeds) is not supported; the frontier's points predict every step")
         if f.cruise_speeds:
             from capo.evaluate import road_spec
             from capo.scenarios import scenario_config
