@@ -130,7 +130,10 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         try:
             scenario = get_scenario(name)
             env = f"env={scenario.env_id}" if scenario.env_id else "no env"
-            print(f"{name:<16} {env:<22} {scenario.describe()}")
+            versions = tuple(getattr(scenario, "versions", ()) or ())
+            listed = (f" (versions {', '.join(map(str, versions))}: {name}@N; default {scenario.default_version})"
+                      if versions else "")
+            print(f"{name:<16} {env:<22} {scenario.describe()}{listed}")
         except Exception as exc:  # noqa: BLE001 - a broken plugin is listed, not fatal
             print(f"{name:<16} (failed to load: {exc})")
     return 0

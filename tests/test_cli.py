@@ -52,6 +52,13 @@ def test_scenarios_lists_the_builtin(capsys):
     assert main(["scenarios"]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("jaywalk "))
     assert "capo/Jaywalk-v0" in line
+    assert "versions 1, 2" in line and "default 2" in line
+
+
+def test_a_scenario_version_that_does_not_exist_is_a_clear_error(capsys):
+    assert main(["eval", "--scenario", "jaywalk@7", "--planner", "idm", "--predictor", "constant_velocity",
+                 "--episodes", "1"]) == 2
+    assert "versions 1, 2" in capsys.readouterr().err
 
 
 def test_unknown_scenario_lists_known_ones(capsys):
