@@ -12,7 +12,7 @@ from capo.evaluate import episode_seeds, run_episodes
 from capo.predictors.base import Predictor
 from capo.predictors.build import build_predictor, default_k
 from capo.registry import make_planner
-from capo.scenarios import DEFAULT_SCENARIO, get_scenario
+from capo.scenarios import DEFAULT_SCENARIO, get_scenario, scenario_config
 from scenarios.base import Simulation, save_gif
 
 
@@ -53,7 +53,7 @@ def render_episode(planner_name: str, predictor_spec: str, seed: int, out: Path,
                    k: int | None = None, max_steps: int | None = None, scenario: str = DEFAULT_SCENARIO) -> Path:
     """Run test episode ``seed`` (episode seed list of ``capo eval --seed seed``, first one) and write a GIF."""
     world = get_scenario(scenario)
-    cfg = world.config(split)
+    cfg = scenario_config(scenario, split)  # "name@version" picks a version
     try:
         renderer = world.renderer(cfg)
     except NotImplementedError as err:

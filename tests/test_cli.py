@@ -76,6 +76,20 @@ def test_render_gif(tmp_path):
     assert im.n_frames == 6
 
 
+def test_render_a_scenario_version(tmp_path, monkeypatch):
+    """``capo render --scenario jaywalk@1`` draws version 1's world (the committed stores'), not the default."""
+    import capo.render
+    from scenarios.jaywalk.sim import JaywalkConfig, JaywalkV2Config
+
+    seen = []
+    real = capo.render.run_episodes
+    monkeypatch.setattr(capo.render, "run_episodes", lambda cfg, *a, **kw: seen.append(type(cfg)) or real(cfg, *a, **kw))
+    for ref in ("jaywalk@1", "jaywalk"):
+        assert main(["render", "--planner", "idm", "--predictor", "constant_velocity", "--seed", "3", "--out",
+                     str(tmp_path / "ep.gif"), "--max-steps", "2", "--scenario", ref]) == 0
+    assert seen == [JaywalkConfig, JaywalkV2Config]
+
+
 def test_collect(tmp_path, capsys):
     assert main(["collect", "--planner", "idm", "--episodes", "1", "--preset", "smoke", "--out", str(tmp_path)]) == 0
     assert list((tmp_path / "datasets").glob("idm-*.safetensors"))
