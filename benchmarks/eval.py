@@ -14,7 +14,8 @@ scripted R2P2 decoder, torch's GRU modules, the whole noise array). Fast: ``fast
 the valid agents only); the benchmark asserts that its episode rows equal the reference's float for
 float (every field except the wall-time field ``planner_ms``). Fast + option: the fast path with
 ``run_episodes(predict_every=P)`` (an explicit option that changes the rows), one side per P given:
-its paired effect on the rows against the fast path is printed (collisions, success, mean speed, ADE, FDE, control error:
+its paired effect on the rows against the fast path is printed (collisions, success, mean speed, ADE, FDE,
+control error:
 the option's mean minus the fast path's, with a 95 % episode-bootstrap interval, ``capo.stats``).
 Prints each side's wall and process CPU time, their ratios and the predictor's share of the wall time.
 The machine may be shared: the CPU-time ratio, measured side by side, is the number to read;
@@ -122,7 +123,8 @@ def main() -> None:
         for k in (int(x) for x in args.k.split(",")):
             for planner in args.planners.split(","):
                 owner = planner if args.own_checkpoints else "idm"
-                checkpoint = next((ROOT / "results/paper/checkpoints").glob(f"{owner}-{CHECKPOINTS[name]}-*.safetensors"))
+                pattern = f"{owner}-{CHECKPOINTS[name]}-*.safetensors"
+                checkpoint = next((ROOT / "results/paper/checkpoints").glob(pattern))
                 model = load_predictor(checkpoint, scenario=cfg)
                 timer = _TimedSample(model)
                 label = f"[{name} {checkpoint.stem.rsplit('-', 1)[0]} {planner} K={k}]"

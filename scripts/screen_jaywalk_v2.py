@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from capo.frontier import format_frontier, measure_frontier, parse_cruise_speeds  # noqa: E402
 from capo.predictors.build import build_predictor  # noqa: E402
 from scenarios.jaywalk import sim as jaywalk_sim  # noqa: E402
-from scenarios.jaywalk.pedestrians import APPROACH, CROSS, CrossingIntent  # noqa: E402
+from scenarios.jaywalk.pedestrians import APPROACH, CROSS  # noqa: E402
 
 REFS = {"cv": ("constant_velocity", 1), "oracle1": ("oracle", 1), "oracle5": ("oracle", 5)}
 
@@ -52,7 +52,7 @@ def premise(cfg, episodes: int = 64, steps: int = 400) -> str:
     r = cfg.geometry.pedestrian_radius
     prev = sim.peds.mode.clone()
     hist = []
-    for t in range(steps):
+    for _ in range(steps):
         sim.step_world()
         mode = sim.peds.mode
         starts += int(((mode == CROSS) & (prev != CROSS)).sum())

@@ -80,14 +80,16 @@ def main() -> None:
     args = ap.parse_args()
     data = load(Path(args.root))
     planners = sorted({p for p, _, _ in data})
-    print("| planner | predictor | cruise m/s | seeds | episodes | mean speed m/s | collisions [95 % CI] | success | timeouts |")
+    print("| planner | predictor | cruise m/s | seeds | episodes | mean speed m/s | collisions [95 % CI] | success "
+          "| timeouts |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for key in sorted(data):
         for cruise, p in sorted(data[key].items()):
             n = p["episodes"]
             lo, hi = wilson(p["collisions"], n)
             print(f"| {key[0]} | {key[1]} K={key[2]} | {cruise:.1f} | {p['seeds']} | {n} | {p['speed_sum'] / n:.2f} | "
-                  f"{100 * p['collisions'] / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] | {100 * p['successes'] / n:.1f} % | "
+                  f"{100 * p['collisions'] / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] | "
+                  f"{100 * p['successes'] / n:.1f} % | "
                   f"{100 * p['timeouts'] / n:.1f} % |")
     print()
     for planner in planners:

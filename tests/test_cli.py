@@ -83,7 +83,8 @@ def test_render_a_scenario_version(tmp_path, monkeypatch):
 
     seen = []
     real = capo.render.run_episodes
-    monkeypatch.setattr(capo.render, "run_episodes", lambda cfg, *a, **kw: seen.append(type(cfg)) or real(cfg, *a, **kw))
+    monkeypatch.setattr(capo.render, "run_episodes",
+                        lambda cfg, *a, **kw: seen.append(type(cfg)) or real(cfg, *a, **kw))
     for ref in ("jaywalk@1", "jaywalk"):
         assert main(["render", "--planner", "idm", "--predictor", "constant_velocity", "--seed", "3", "--out",
                      str(tmp_path / "ep.gif"), "--max-steps", "2", "--scenario", ref]) == 0

@@ -141,7 +141,7 @@ def frontier_task(point: FrontierTask, checkpoint: str | None) -> FrontierResult
         rows = run_episodes(test_cfg, planner_from_spec(cell.planner_spec), predictor,
                             episode_seeds(cell.eval.seed, point.episodes), point.k, on_episode_done=report_progress,
                             control_error_every=cell.eval.control_error_every, cruise_speed=point.cruise_speed,
-                            predict_every=cell.eval.predict_every)  # the cell's period: the curve's limit point is its rows
+                            predict_every=cell.eval.predict_every)  # the cell's period, as its rows (the limit point)
         return FrontierResult(point, rows, time.perf_counter() - start)
     except Exception:  # noqa: BLE001 - one failing point must not end the grid; it is recorded
         return FrontierResult(point, [], time.perf_counter() - start, traceback.format_exc())

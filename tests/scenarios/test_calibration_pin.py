@@ -14,7 +14,14 @@ from dataclasses import asdict
 from planners.idm import IDMConfig
 from planners.mpc import MPCConfig
 from planners.stopper import StopperConfig
-from scenarios.jaywalk import JaywalkConfig, JaywalkScenario, PedestrianConfig, PedestrianType, RoadGeometry, jaywalk_config
+from scenarios.jaywalk import (
+    JaywalkConfig,
+    JaywalkScenario,
+    PedestrianConfig,
+    PedestrianType,
+    RoadGeometry,
+    jaywalk_config,
+)
 from scenarios.jaywalk.pedestrians import CrossingIntent, IntentPedestrianConfig
 from scenarios.jaywalk.sim import JaywalkV2Config
 
