@@ -41,9 +41,9 @@ def canonical_scenario(ref: str) -> str:
     scenario = get_scenario(name)
     versions = _versions(scenario)
     if not versions:
-        if version is not None and version != scenario.config("train").scenario_version:
-            raise ValueError(f"scenario {name!r} has one version, {scenario.config('train').scenario_version}; "
-                             f"got {ref!r}")
+        own = scenario.config("train").scenario_version if version is not None else None
+        if version is not None and version != own:
+            raise ValueError(f"scenario {name!r} has one version, {own}; got {ref!r}")
         return name
     if version is None:
         version = int(scenario.default_version)
@@ -89,11 +89,8 @@ def scenario_config(name: str = DEFAULT_SCENARIO, split: str = "train") -> Scena
     scenario = get_scenario(bare)
     if version is None:
         return scenario.config(split)
-    if not _versions(scenario):
-        canonical_scenario(name)  # a single-version scenario: only its own version is accepted
-        return scenario.config(split)
-    canonical_scenario(name)  # an unknown version lists the known ones
-    return scenario.config(split, version=version)
+    canonical_scenario(name)  # an unknown version (or another than a single-version scenario's own) lists the known
+    return scenario.config(split, version=version) if _versions(scenario) else scenario.config(split)
 
 
 def default_config(split: str = "train") -> ScenarioConfig:
