@@ -34,10 +34,12 @@ log = logging.getLogger("capo")
 
 def road_spec(cfg: ScenarioConfig) -> RoadSpec:
     """The planners' view of the scenario's road: ``cfg.road()`` must give every ``RoadSpec`` field, no other
-    (the operating point, ``RoadSpec.OPERATING_POINT``, is the evaluation's: ``run_episodes(cruise_speed=...)``)."""
+    (the operating point, ``RoadSpec.OPERATING_POINT``, is the evaluation's: ``run_episodes(cruise_speed=...)``;
+    the agents' extent, ``RoadSpec.EXTENT``, may be left out: discs)."""
     road = dict(cfg.road())
     known = [f.name for f in fields(RoadSpec) if f.name not in RoadSpec.OPERATING_POINT]
-    missing, unknown = [k for k in known if k not in road], sorted(set(road) - set(known))
+    missing = [k for k in known if k not in road and k not in RoadSpec.EXTENT]
+    unknown = sorted(set(road) - set(known))
     if missing or unknown:
         parts = ([f"lacks {', '.join(missing)}"] if missing else []) + ([f"has unknown {', '.join(unknown)}"]
                                                                        if unknown else [])

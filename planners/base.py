@@ -35,9 +35,13 @@ BUILTIN_CONTROL_RANGE = (-8.0, 2.0)
 class RoadSpec:
     """What a planner knows about the road and the ego vehicle (a scenario's ``road()`` gives every field).
 
-    The ego drives along ``y = lane_center`` towards +x; an agent conflicts with it when its disc
-    of ``agent_radius`` overlaps the ego's band ``lane_center +- ego_width / 2`` (plus the
-    planner's lateral margin: :meth:`band`) ahead of the front bumper. ``speed_limit`` is the
+    The ego drives along ``y = lane_center`` towards +x. An agent is a road-aligned box of
+    ``agent_length`` (along x) by ``agent_width`` centred on its position and grown by
+    ``agent_radius`` on every side: a pedestrian is a disc (0 x 0, the defaults), a vehicle a
+    5 m x 2 m box. It conflicts with the ego when it overlaps the ego's band
+    ``lane_center +- ego_width / 2`` (plus the planner's lateral margin: :meth:`band`) ahead of
+    the front bumper; its gap is measured to its rear edge, ``x - agent_length / 2``
+    (:func:`conflict_gaps`). A scenario's ``road()`` may leave the extent out (:attr:`EXTENT`). ``speed_limit`` is the
     legal limit the simulation enforces; ``cruise_speed`` is the operating point, the speed the
     ego aims for on a free road (``None``: the limit), which the evaluation sets and the scenario
     does not give (:attr:`OPERATING_POINT`); planners read :attr:`target_speed`. ``dt`` is the
@@ -46,6 +50,8 @@ class RoadSpec:
 
     # fields the evaluation sets for a run, not part of a scenario's road()
     OPERATING_POINT: ClassVar[tuple[str, ...]] = ("cruise_speed",)
+    # fields a scenario's road() may omit (agents without extent: discs of agent_radius)
+    EXTENT: ClassVar[tuple[str, ...]] = ("agent_length", "agent_width")
 
     lane_center: float = 1.75  # [m] y of the ego lane centre
     ego_length: float = 4.5  # [m] front bumper to rear bumper
@@ -54,8 +60,14 @@ class RoadSpec:
     speed_limit: float = 20.1168  # [m/s] legal limit, enforced by the simulation
     dt: float = 0.1  # [s] step of the predicted futures
     cruise_speed: float | None = None  # [m/s] desired speed on a free road, 0 < cruise_speed <= speed_limit
+    agent_length: float = 0.0  # [m] an agent's box along x (before agent_radius); its gap is to x - length / 2
+    agent_width: float = 0.0  # [m] an agent's box across the road (before agent_radius)
 
     def __post_init__(self) -> None:
+        for name in self.EXTENT:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= float(value) < float("inf")):
+                raise ValueError(f"RoadSpec.{name} must be a finite length >= 0 m, got {value!r}")
         c = self.cruise_speed
         if c is not None and not 0.0 < float(c) <= self.speed_limit:  # NaN fails too
             raise ValueError(f"RoadSpec.cruise_speed must be a speed in (0, speed_limit = {self.speed_limit:g}] m/s "
@@ -68,7 +80,8 @@ class RoadSpec:
 
     def band(self, lateral_margin: float) -> tuple[float, float]:
         """y-interval in which an agent conflicts with the ego path, [m]."""
-        half = 0.5 * self.ego_width + self.agent_radius + lateral_margin
+        # adding a zero width is exact: the pedestrian worlds' bands stay bit for bit what they were
+        half = 0.5 * self.ego_width + self.agent_radius + lateral_margin + 0.5 * self.agent_width
         return self.lane_center - half, self.lane_center + half
 
 
@@ -364,8 +377,10 @@ def conflict_gaps(inp: PlannerInput, lateral_margin: float) -> Tensor:
 
     The current position is step 0, the predicted futures steps 1..T. A point
     conflicts when it is inside the lateral band and ahead of the front bumper; a
-    point beside or behind the ego is no reason to brake (braking cannot avoid it).
-    Masked agents and non-conflicting points get ``NO_CONFLICT``. Differentiable in
+    point beside or behind the ego is no reason to brake (braking cannot avoid it). The gap is
+    to the agent's rear edge, ``x - road.agent_length / 2`` (an agent with length: a vehicle;
+    0 for a disc), clamped at 0 for an agent whose centre is ahead of the bumper but whose rear
+    overlaps it. Masked agents and non-conflicting points get ``NO_CONFLICT``. Differentiable in
     the x coordinates of the points.
 
     Returns ``[B, N, K, T + 1]`` metres.
@@ -378,6 +393,8 @@ def conflict_gaps(inp: PlannerInput, lateral_margin: float) -> Tensor:
     gap = points[..., 0] - ego_x
     in_band = (points[..., 1] >= lo) & (points[..., 1] <= hi)
     valid = in_band & (gap >= 0.0) & inp.mask[:, :, None, None] & torch.isfinite(gap)
+    if inp.road.agent_length > 0.0:  # a branch, not a subtraction of 0: disc worlds keep their exact graph
+        gap = (gap - 0.5 * inp.road.agent_length).clamp_min(0.0)
     safe_gap = torch.where(valid, gap, torch.zeros_like(gap))  # keep NaN/inf out of the graph
     return torch.where(valid, safe_gap, torch.full_like(gap, NO_CONFLICT))
 
