@@ -535,28 +535,35 @@ def _interval_distance(min_a: Tensor, max_a: Tensor, min_b: Tensor, max_b: Tenso
     return torch.where(min_a < min_b, min_b - max_a, min_a - max_b)
 
 
-def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Noise | None = None) -> TrafficState:
+def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Noise | None = None,
+         controlled: Tensor | None = None, accel: Tensor | None = None) -> TrafficState:
     """``road.act(); road.step(road.dt)`` for every episode. Pure: returns a new ``[E, V]`` state.
 
     noise: draws the aggressive vehicles' random check times; needed only when
     ``cfg.aggressive.rate > 0``.
+    controlled, accel: ``[E, V]`` bool and m/s^2: vehicles driven from outside (an ego). Such a
+    vehicle makes no lane decision, keeps its lane (steering to its target lane's centre: 0 on
+    the centre) and takes ``accel`` as it is (no IDM, no clip); to the others it is a vehicle
+    like any, the follower and the gap of their IDM and MOBIL. highway-env's ``ControlledVehicle``
+    under a longitudinal action.
     """
     p, s, dt = cfg.idm, state, road.dt
     e, n = s.x.shape
     k = _Flat(s)
     front, rear = _neighbours(s, road, p)
     active = ~s.crashed
+    free = active if controlled is None else active & ~controlled  # vehicles that decide for themselves
 
     # Lateral decision (change_lane_policy).
-    changing = active & (s.lane != s.target_lane)
-    due = active & ~changing & (p.lane_change_delay < s.timer)
+    changing = free & (s.lane != s.target_lane)
+    due = free & ~changing & (p.lane_change_delay < s.timer)
     check, max_braking, min_gain = due, s.max_braking_imposed, s.min_acc_gain
     agg = cfg.aggressive
     if agg.rate > 0:
         if noise is None:
             raise ValueError("aggressive merges (rate > 0) need a noise source")
         u = noise.uniform(_STREAM_AGGRESSIVE, (n,)).to(torch.float64)
-        fire = active & ~changing & s.aggressive & (u < -math.expm1(-agg.rate * dt))
+        fire = free & ~changing & s.aggressive & (u < -math.expm1(-agg.rate * dt))
         check = due | fire
         max_braking = torch.where(fire, agg.max_braking_imposed, max_braking)
         min_gain = torch.where(fire, agg.min_acc_gain, min_gain)
@@ -579,6 +586,10 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
                                     front.gather(2, lanes), s.delta[..., None]).unbind(-1)
     acc = torch.where(s.lane != target, torch.minimum(acc, acc_target), acc).clamp(-p.acc_max, p.acc_max)
     steer = torch.where(active, steer, torch.zeros_like(steer))
+    if controlled is not None:
+        if accel is None:
+            raise ValueError("controlled vehicles need their accel")
+        acc = torch.where(controlled, accel.to(acc.dtype), acc)
     acc = torch.where(active, acc, -1.0 * s.speed)
     acc = torch.where(s.speed > p.max_speed, torch.minimum(acc, 1.0 * (p.max_speed - s.speed)), acc)
     acc = torch.where(s.speed < p.min_speed, torch.maximum(acc, 1.0 * (p.min_speed - s.speed)), acc)
@@ -601,18 +612,22 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
 
 
 def sample_futures(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, k: int, horizon: int,
-                   generator: torch.Generator) -> Tensor:
+                   generator: torch.Generator, controlled: Tensor | None = None) -> Tensor:
     """K sampled futures of every vehicle from ``state``: the oracle.
 
     Runs :func:`step` itself, with the vehicles' hidden traits, on ``K`` copies of the state; the
-    aggressive check times are drawn from ``generator``. Returns ``[E, V, K, T, 2]`` float64 (x, y) m.
+    aggressive check times are drawn from ``generator``. ``controlled`` ``[E, V]`` bool: vehicles
+    driven from outside (the ego), which the oracle does not know the plan of and rolls out at
+    constant speed in their lane. Returns ``[E, V, K, T, 2]`` float64 (x, y) m.
     """
     e, v = state.x.shape
     sim = state.repeat(k)
     noise = GeneratorNoise(e * k, generator)
     out = torch.empty(e * k, v, horizon, 2, dtype=state.x.dtype)
+    held = None if controlled is None else controlled.repeat_interleave(k, dim=0)
+    coast = None if held is None else torch.zeros(e * k, v, dtype=state.x.dtype)
     for t in range(horizon):
-        sim = step(sim, road, cfg, noise)
+        sim = step(sim, road, cfg, noise, held, coast)
         out[:, :, t, 0], out[:, :, t, 1] = sim.x, sim.y
     return out.reshape(e, k, v, horizon, 2).transpose(1, 2)
 

@@ -1,0 +1,163 @@
+"""The highway scenario (issue 23): the plugin, its simulation, the oracle, the gym env and the renderer."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import capo  # noqa: F401  (registers capo/Highway-v0)
+from capo.evaluate import road_spec, run_episodes
+from capo.predictors.constant_velocity import ConstantVelocityPredictor
+from capo.predictors.oracle import OraclePredictor
+from capo.registry import PLANNERS, make_planner
+from capo.scenarios import get_scenario, scenario_config
+from scenarios.base import COLLISION, RUNNING, ScenarioConfig, Simulation
+from scenarios.highway import HighwaySim, highway_config
+from scenarios.highway.traffic import AggressiveMerge
+
+
+def calm(split: str = "train"):
+    """No aggressive merges: the traffic is deterministic given the ego's motion."""
+    cfg = highway_config(split)
+    return replace(cfg, traffic=replace(cfg.traffic, aggressive=AggressiveMerge(rate=0.0)))
+
+
+def test_registered_with_both_splits_and_more_aggressive_test_traffic():
+    scenario = get_scenario("highway")
+    train, test = scenario.config("train"), scenario_config("highway", "test")
+    assert isinstance(train, ScenarioConfig) and (train.split, test.split) == ("train", "test")
+    assert test.traffic.traits.aggressive_share > train.traffic.traits.aggressive_share
+    road = road_spec(train)
+    assert (road.agent_length, road.agent_width, road.agent_radius) == (5.0, 2.0, 0.0)
+    assert road.lane_center == -train.ego_lane * train.road_geometry.lane_width
+    with pytest.raises(ValueError, match="ego_lane"):
+        highway_config(ego_lane=7)
+
+
+def test_simulation_protocol_shapes_and_the_ego_keeps_its_lane():
+    cfg = highway_config("test")
+    sim = cfg.simulation([1, 2, 3])
+    assert isinstance(sim, Simulation) and len(sim.ego_history) == cfg.past_steps
+    obs = sim.observe()
+    e, m, p = 3, cfg.traffic.n_vehicles, cfg.past_steps
+    assert obs.agents_past.shape == (e, m, p, 2) and obs.mask.shape == (e, m) and obs.ego.shape == (e, 3)
+    assert obs.mask.any(dim=1).all()  # traffic around every ego
+    for _ in range(40):
+        sim.step(torch.zeros(3))
+    ego = sim.traffic
+    assert torch.equal(ego.y[:, 0], torch.full((3,), cfg.ego_lane * cfg.road_geometry.lane_width,
+                                               dtype=torch.float64))
+    assert sim.t == 40 and len(sim.ego_history) == p + 40
+    running = sim.outcome == RUNNING
+    torch.testing.assert_close(sim.v[running], torch.full((int(running.sum()),), cfg.ego_start_speed))
+
+
+def test_an_episode_does_not_depend_on_its_batch():
+    cfg = highway_config("test")
+    alone, batch = cfg.simulation([7]), cfg.simulation([3, 7, 11])
+    for step in range(30):
+        accel = torch.full((3,), 1.0 if step < 10 else -2.0)
+        alone.step(accel[:1])
+        batch.step(accel)
+    assert torch.equal(alone.observe().agents_past[0], batch.observe().agents_past[1])
+    assert torch.equal(alone.x[0], batch.x[1])
+
+
+def test_realised_futures_are_the_later_observations():
+    cfg = highway_config("test")
+    sim = cfg.simulation([5, 6])
+    for _ in range(cfg.future_steps + 3):
+        sim.step(torch.zeros(2))
+    fut = sim.realised_futures(2)
+    assert fut.shape == (2, cfg.traffic.n_vehicles, cfg.future_steps, 2)
+    assert torch.equal(fut[:, :, -1], sim.positions[cfg.warmup_steps + 2 + cfg.future_steps - 1])
+
+
+def test_flooring_it_into_traffic_ends_in_collisions():
+    cfg = highway_config("test")
+    sim = cfg.simulation(list(range(20)))
+    for _ in range(cfg.max_steps):
+        if not bool(sim.active.any()):
+            break
+        sim.step(torch.full((20,), cfg.accel_max))
+    assert int((sim.outcome == COLLISION).sum()) >= 5  # 9 of these 20: the others find their lane free
+
+
+def test_the_oracle_without_random_merges_predicts_a_constant_speed_ego_exactly():
+    cfg = calm("test")
+    sim: HighwaySim = cfg.simulation([4, 9])
+    obs = sim.observe()
+    futures = cfg.oracle_sample(obs.state, obs.mask, 2, torch.Generator().manual_seed(0))  # [2, M, 2, T, 2]
+    for _ in range(cfg.future_steps):
+        sim.step(torch.zeros(2))  # the oracle rolls the ego out at constant speed
+    real = sim.realised_futures(0)
+    mask = obs.mask[:, :, None, None]
+    for k in range(2):
+        err = torch.where(mask, (futures[:, :, k] - real).abs(), torch.zeros_like(real))
+        assert float(err.max()) < 1e-3  # float64 traffic, float32 observations
+    unobserved = ~obs.mask
+    assert torch.equal(futures[unobserved][:, 0, 0], obs.agents_past[:, :, -1][unobserved])
+
+
+@pytest.mark.parametrize("planner", PLANNERS.names())
+def test_every_planner_drives_it_with_constant_velocity_and_the_oracle(planner):
+    cfg = highway_config("test", route_length=120.0, max_time=10.0)  # short: the oracle rolls out all the traffic
+    for predictor, k in ((ConstantVelocityPredictor(cfg), 1), (OraclePredictor(cfg), 2)):
+        rows = run_episodes(cfg, make_planner(planner), predictor, [0, 1], k)
+        assert len(rows) == 2
+        assert all(r["planner_fallbacks"] == 0 and r["prediction_fallbacks"] == 0 for r in rows)
+        assert all(r["outcome"] in ("success", "collision", "timeout") for r in rows)
+        assert all(np.isfinite(r["ade"]) and r["speed"] > 5.0 for r in rows)
+
+
+def test_the_gym_environment_passes_check_env_and_matches_the_simulation():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make("capo/Highway-v0", render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=12)
+    sim = highway_config("test").simulation([12])
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(np.array([0.5], np.float32))
+        sim.step(torch.tensor([0.5]))
+    np.testing.assert_array_equal(obs["agents_past"], sim.observe().agents_past[0].numpy())
+    frame = env.render()
+    assert frame.shape == (200, 1000, 3) and frame.dtype == np.uint8
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 5  # lanes, vehicles, text: not a blank frame
+
+
+def test_the_renderer_draws_vehicles_and_predictions():
+    cfg = highway_config("test")
+    renderer = get_scenario("highway").renderer(cfg)
+    sim = cfg.simulation([3])
+    obs = sim.observe()
+    agents = obs.agents_past[0, :, -1].numpy()
+    plain = renderer.frame(float(sim.x[0]), float(sim.v[0]), agents, None, obs.mask[0].numpy())
+    futures = cfg.oracle_sample(obs.state, obs.mask, 2, torch.Generator().manual_seed(1))[0].numpy()
+    drawn = renderer.frame(float(sim.x[0]), float(sim.v[0]), agents, futures, obs.mask[0].numpy())
+    orange = np.all(drawn == np.array([255, 150, 0]), axis=-1) | (np.abs(drawn.astype(int) - [255, 150, 0]).sum(-1)
+                                                                  < 120)
+    assert orange.sum() > orange.size * 1e-4 and not np.array_equal(plain, drawn)
+    with pytest.raises(ValueError, match="predictions"):
+        renderer.frame(0.0, 0.0, agents, futures[:2], obs.mask[0].numpy())
+
+
+def test_the_smoke_preset_runs_on_the_highway(tmp_path):
+    """`capo grid --preset smoke scenario="highway"`: R2P2 trained on vehicles, evaluated, diagnosed, tabled."""
+    import sqlite3
+
+    from capo.cli import main
+
+    out = tmp_path / "store"
+    args = ["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet", 'scenario="highway"',
+            "frontier.cruise_speeds=[]"]
+    assert main(args) == 0
+    with sqlite3.connect(out / "results.sqlite") as db:
+        cells = db.execute("select count(*) from runs where status = 'done'").fetchone()[0]
+    assert cells == 3  # nll, cf_max, constant velocity on idm
+    table = (out / "table.md").read_text()
+    assert "highway" in table and "R2P2" in table
