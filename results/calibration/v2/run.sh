@@ -7,6 +7,9 @@
 # velocity, then the oracle at K = 1, then at K = 5), seed 0 before seed 1.
 # Summary: python scripts/v2_gates.py results/calibration/v2
 set -euo pipefail
+# One thread: beside other work on this 2-core machine torch's two OpenMP threads oversubscribe the
+# cores and small tensor ops slow down by up to 300x (measured: isfinite on 56k elements 32 ms vs 0.1 ms).
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 cd "$(dirname "$0")/../../.."
 OUT=${OUT:-results/calibration/v2}
 EPISODES=${EPISODES:-500}
