@@ -25,6 +25,8 @@ def parse(text: str) -> dict:
     for item in filter(None, text.split(",")):
         key, value = item.split("=")
         out[key] = tuple(float(v) for v in value.split(":")) if ":" in value else float(value)
+        if key == "n_vehicles":
+            out[key] = int(out[key])
     return out
 
 
@@ -36,11 +38,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--aggressive", default="")
     ap.add_argument("--traits", default="")
+    ap.add_argument("--traffic", default="", help="TrafficConfig fields, e.g. n_vehicles=20")
     ap.add_argument("--refs", default="cv:1,oracle:1,oracle:5")
     args = ap.parse_args()
     cfg = highway_config("test")
     traffic = replace(cfg.traffic, aggressive=replace(cfg.traffic.aggressive, **parse(args.aggressive)),
-                      traits=replace(cfg.traffic.traits, **parse(args.traits)))
+                      traits=replace(cfg.traffic.traits, **parse(args.traits)), **parse(args.traffic))
     cfg = replace(cfg, traffic=traffic)
     print(traffic.aggressive, traffic.traits, flush=True)
     speeds = [float(c) for c in args.cruise.split(",")]

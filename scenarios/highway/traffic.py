@@ -103,6 +103,9 @@ class TraitRanges:
     max_braking_imposed: tuple[float, float] = (2.0, 2.0)  # [m/s^2]
     delta: tuple[float, float] = (4.0, 4.0)  # [-]
     aggressive_share: float = 0.0  # [-] probability that a vehicle is aggressive
+    # [m/s] added to the target speed of a vehicle spawned in lane l (entry l; empty: none): faster
+    # lanes on the left, as on a real highway (a vehicle keeps its target when it changes lane)
+    lane_speed_offset: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -261,7 +264,13 @@ def spawn(road: HighwayRoad, cfg: TrafficConfig, noise: Noise) -> TrafficState:
     def draw(bounds: tuple[float, float], col: int) -> Tensor:
         return bounds[0] + w[..., col] * (bounds[1] - bounds[0])
 
-    return make_state(x, lane, speed, road, target_speed=draw(r.target_speed, 0), politeness=draw(r.politeness, 1),
+    target_speed = draw(r.target_speed, 0)
+    if r.lane_speed_offset:
+        if len(r.lane_speed_offset) != road.n_lanes:
+            raise ValueError(f"TraitRanges.lane_speed_offset needs one entry per lane ({road.n_lanes}), "
+                             f"got {len(r.lane_speed_offset)}")
+        target_speed = target_speed + torch.tensor(r.lane_speed_offset, dtype=torch.float64)[lane]
+    return make_state(x, lane, speed, road, target_speed=target_speed, politeness=draw(r.politeness, 1),
                       min_acc_gain=draw(r.min_acc_gain, 2), max_braking_imposed=draw(r.max_braking_imposed, 3),
                       delta=draw(r.delta, 4), aggressive=w[..., 5] < r.aggressive_share, idm=cfg.idm)
 

@@ -161,3 +161,18 @@ def test_the_smoke_preset_runs_on_the_highway(tmp_path):
     assert cells == 3  # nll, cf_max, constant velocity on idm
     table = (out / "table.md").read_text()
     assert "highway" in table and "R2P2" in table
+
+
+def test_lane_speed_offsets_shift_the_target_speeds_of_each_lane():
+    from scenarios.highway.traffic import HighwayRoad, TrafficConfig, TraitRanges, spawn
+    from scenarios.noise import CounterNoise
+
+    road, noise = HighwayRoad(), CounterNoise(torch.arange(50))
+    plain = TrafficConfig(traits=TraitRanges(target_speed=(20.0, 26.0)))
+    shifted = replace(plain, traits=replace(plain.traits, lane_speed_offset=(4.0, 2.0, -4.0, -8.0)))
+    a, b = spawn(road, plain, noise), spawn(road, shifted, noise)
+    offset = torch.tensor([4.0, 2.0, -4.0, -8.0], dtype=torch.float64)[a.lane]
+    torch.testing.assert_close(b.target_speed, a.target_speed + offset)
+    assert torch.equal(a.x, b.x) and torch.equal(a.lane, b.lane)
+    with pytest.raises(ValueError, match="one entry per lane"):
+        spawn(road, replace(plain, traits=replace(plain.traits, lane_speed_offset=(1.0,))), noise)
