@@ -9,7 +9,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from capo.registry import PLANNERS, UnknownNameError
 
@@ -379,6 +379,12 @@ def _add_common(p: argparse.ArgumentParser, split: bool = True) -> None:
     p.add_argument("--scenario", default="jaywalk", help="registered scenario (see `capo scenarios`)")
 
 
+def _add_threads(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads (default 1, as each grid worker: the closed loop is many small tensor ops, "
+                        "and two threads beside any other load on a 2-core machine made them up to 300x slower)")
+
+
 def grid_fields_help() -> str:
     """The ``field=value`` overrides of ``capo grid``: an example and every field, read from the config classes."""
     import dataclasses
@@ -445,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-other-scenario", action="store_true",
                    help="run a checkpoint trained on another scenario against this one")
     _add_common(p)
+    _add_threads(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("frontier", help="closed-loop evaluation of one predictor at several cruise speeds")
@@ -459,6 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction refresh period of every point (as capo eval's; default 1: every step)")
     p.add_argument("--json", action="store_true", help="print the points as a JSON list")
     _add_common(p)
+    _add_threads(p)
     p.set_defaults(func=cmd_frontier)
 
     p = sub.add_parser("diagnose", help="control-aware open-loop scores of a predictor on held-out test frames")
@@ -472,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="capo-results", help="cache of frames and datasets")
     p.add_argument("--json", action="store_true", help="print the scores as JSON")
     _add_common(p, split=False)
+    _add_threads(p)
     p.set_defaults(func=cmd_diagnose)
 
     p = sub.add_parser("render", help="write an animated episode (GIF)")
@@ -542,15 +551,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _set_threads(threads: int | None) -> Callable[[], None]:
+    """Set torch's intra-op threads for a command; returns what puts the previous count back."""
+    import torch
+
+    from capo.grid.cells import CELL_THREADS
+
+    if threads is not None and threads < 1:
+        raise SystemExit(f"capo: error: --threads must be >= 1, got {threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(CELL_THREADS if threads is None else threads)
+    return lambda: torch.set_num_threads(before)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("PYTHONWARNINGS", "ignore::UserWarning")
     logging.basicConfig(level=logging.WARNING, format="capo: %(message)s")
     args = build_parser().parse_args(argv)
+    restore = _set_threads(args.threads) if hasattr(args, "threads") else None
     try:
         return int(args.func(args) or 0)
     except (UnknownNameError, ValueError, FileNotFoundError, ImportError) as exc:
         print(f"capo {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if restore is not None:  # main() called in-process (a notebook, the tests) leaves torch as it was
+            restore()
 
 
 if __name__ == "__main__":

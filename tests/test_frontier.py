@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+import capo.frontier as measure_frontier_module
 from capo.cli import main
 from capo.frontier import FrontierPoint, measure_frontier, parse_cruise_speeds
 from capo.predictors.build import build_predictor
@@ -71,3 +72,22 @@ def test_measure_frontier_refuses_bad_arguments():
         measure_frontier(CFG, "idm", predictor, 1, [], episodes=1, seed=0)
     with pytest.raises(ValueError, match="episodes must be >= 1"):
         measure_frontier(CFG, "idm", predictor, 1, [10.0], episodes=0, seed=0)
+
+
+def test_cli_runs_on_the_threads_asked_for_and_leaves_torch_as_it_was(monkeypatch):
+    import torch
+
+    seen = []
+    real = measure_frontier_module.measure_frontier
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(measure_frontier_module, "measure_frontier", spy)
+    before = torch.get_num_threads()
+    args = ["frontier", "--planner", "idm", "--predictor", "constant_velocity", "--episodes", "1"]
+    assert main(args) == 0 and main([*args, "--threads", "2"]) == 0
+    assert seen == [1, 2] and torch.get_num_threads() == before
+    with pytest.raises(SystemExit, match="threads"):
+        main([*args, "--threads", "0"])
