@@ -43,7 +43,7 @@ from torch import Tensor
 from ..noise import GeneratorNoise, Noise
 
 # Noise streams (scenarios.noise.Noise): the aggressive timing (per step); spawn's placement and traits.
-_STREAM_AGGRESSIVE, _STREAM_SPAWN, _STREAM_TRAITS = 0, 1, 2
+_STREAM_AGGRESSIVE, _STREAM_SPAWN, _STREAM_TRAITS, _STREAM_ANNOUNCE = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -122,6 +122,14 @@ class AggressiveMerge:
     rate: float = 0.0  # [1/s]
     max_braking_imposed: float = 6.0  # [m/s^2]
     min_acc_gain: float = -1.0  # [m/s^2]
+    # Announced merges (not highway-env's: its lane changes start at once). With probability
+    # ``announce_share`` a merge the check accepts is first announced: for ``announce_time`` seconds
+    # the vehicle holds ``announce_offset`` metres off its lane's centre towards the new lane (a
+    # driver edging to the line); then it merges if the check still accepts (else it returns to
+    # its lane's centre). The pending merge is hidden state (the oracle knows it).
+    announce_share: float = 0.0  # [-]
+    announce_time: float = 1.5  # [s]
+    announce_offset: float = 1.0  # [m]
 
 
 @dataclass(frozen=True)
@@ -171,6 +179,10 @@ class TrafficState:
     max_braking_imposed: Tensor  # m/s^2
     delta: Tensor  # -
     aggressive: Tensor  # bool
+    # An announced merge (AggressiveMerge.announce_share): the lane it will merge into (-1: none) and
+    # the seconds since it was announced.
+    merge_lane: Tensor  # int64
+    merge_timer: Tensor  # s
 
     def repeat(self, k: int) -> "TrafficState":
         """[E, V] -> [E*K, V], each episode repeated K times consecutively."""
@@ -246,7 +258,8 @@ def make_state(x: Tensor, lane: Tensor, speed: Tensor, road: HighwayRoad, *, y: 
         target_speed=trait(target_speed, traits.target_speed), politeness=trait(politeness, traits.politeness),
         min_acc_gain=trait(min_acc_gain, traits.min_acc_gain),
         max_braking_imposed=trait(max_braking_imposed, traits.max_braking_imposed), delta=trait(delta, traits.delta),
-        aggressive=torch.zeros(e, v, dtype=torch.bool) if aggressive is None else aggressive.to(torch.bool))
+        aggressive=torch.zeros(e, v, dtype=torch.bool) if aggressive is None else aggressive.to(torch.bool),
+        merge_lane=torch.full((e, v), -1, dtype=torch.int64), merge_timer=torch.zeros(e, v, dtype=f64))
 
 
 def spawn(road: HighwayRoad, cfg: TrafficConfig, noise: Noise) -> TrafficState:
@@ -430,9 +443,14 @@ def _aborts(s: TrafficState, k: _Flat, p: IDMParams, changing: Tensor, chosen: T
     return abort
 
 
-def _steering(s: TrafficState, p: IDMParams, road: HighwayRoad, target: Tensor) -> Tensor:
-    """``ControlledVehicle.steering_control(target_lane)`` on a straight lane, clipped: [E, V] rad."""
+def _steering(s: TrafficState, p: IDMParams, road: HighwayRoad, target: Tensor,
+              offset: Tensor | None = None) -> Tensor:
+    """``ControlledVehicle.steering_control(target_lane)`` on a straight lane, clipped: [E, V] rad.
+
+    offset: [E, V] m added to the target lane's centre line (an announced merge's edge; None: 0)."""
     lat = s.y - target.to(s.y.dtype) * road.lane_width
+    if offset is not None:
+        lat = lat - offset
     lateral_speed = -(1 / p.tau_lateral) * lat
     heading_cmd = torch.arcsin((lateral_speed / _not_zero(s.speed)).clamp(-1, 1))
     heading_ref = 0.0 + heading_cmd.clamp(-math.pi / 4, math.pi / 4)
@@ -563,32 +581,56 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
     active = ~s.crashed
     free = active if controlled is None else active & ~controlled  # vehicles that decide for themselves
 
-    # Lateral decision (change_lane_policy).
+    # Lateral decision (change_lane_policy). A vehicle with an announced merge pending decides nothing else.
     changing = free & (s.lane != s.target_lane)
-    due = free & ~changing & (p.lane_change_delay < s.timer)
+    pending = free & (s.merge_lane >= 0)
+    due = free & ~changing & ~pending & (p.lane_change_delay < s.timer)
     check, max_braking, min_gain = due, s.max_braking_imposed, s.min_acc_gain
     agg = cfg.aggressive
+    fire = torch.zeros_like(due)
     if agg.rate > 0:
         if noise is None:
             raise ValueError("aggressive merges (rate > 0) need a noise source")
         u = noise.uniform(_STREAM_AGGRESSIVE, (n,)).to(torch.float64)
-        fire = free & ~changing & s.aggressive & (u < -math.expm1(-agg.rate * dt))
+        fire = free & ~changing & ~pending & s.aggressive & (u < -math.expm1(-agg.rate * dt))
         check = due | fire
         max_braking = torch.where(fire, agg.max_braking_imposed, max_braking)
         min_gain = torch.where(fire, agg.min_acc_gain, min_gain)
-    target = s.target_lane
+    target, merge_lane, merge_timer = s.target_lane, s.merge_lane, s.merge_timer
     if bool(check.any()):
         rows = check.nonzero(as_tuple=True)
         ok = _mobil(s, road, p, k, front, rear, rows, max_braking[rows], min_gain[rows])
         lane = s.lane[rows]
         new = torch.where(ok[:, 1], lane + 1, torch.where(ok[:, 0], lane - 1, lane))  # right is tried last: wins
+        if agg.announce_share > 0:  # an aggressive merge is announced first: pending, the target unchanged
+            announce = noise.uniform(_STREAM_ANNOUNCE, (n,)).to(torch.float64)[rows] < agg.announce_share
+            announce = announce & fire[rows] & (new != lane)
+            merge_lane = merge_lane.index_put(rows, torch.where(announce, new, merge_lane[rows]))
+            merge_timer = merge_timer.index_put(rows, torch.where(announce, 0.0, merge_timer[rows]))
+            new = torch.where(announce, lane, new)
         target = target.index_put(rows, new)
+    commit = pending & (s.merge_timer >= agg.announce_time)
+    if bool(commit.any()):  # the announced merges that are due: checked again with the aggressive thresholds
+        rows = commit.nonzero(as_tuple=True)
+        ok = _mobil(s, road, p, k, front, rear, rows, torch.full((len(rows[0]),), agg.max_braking_imposed,
+                                                                 dtype=s.x.dtype),
+                    torch.full((len(rows[0]),), agg.min_acc_gain, dtype=s.x.dtype))
+        lane, wanted = s.lane[rows], s.merge_lane[rows]
+        go = torch.where(wanted > lane, ok[:, 1], ok[:, 0]) & ((wanted - lane).abs() == 1)
+        target = target.index_put(rows, torch.where(go, wanted, target[rows]))
+        merge_lane = merge_lane.index_put(rows, torch.full_like(wanted, -1))
+    merge_timer = torch.where(merge_lane >= 0, merge_timer + dt, torch.zeros_like(merge_timer))
     abort = _aborts(s, k, p, changing, target) if bool(changing.any()) else torch.zeros_like(changing)
     target = torch.where(abort, s.lane, target)
     timer = torch.where(due, torch.zeros_like(s.timer), s.timer)
 
-    # Controls: steering to the target lane; IDM in the current lane, and the target lane while changing.
-    steer = _steering(s, p, road, target)
+    # Controls: steering to the target lane (an announced merge: to its edge); IDM in the current lane,
+    # and the target lane while changing.
+    edge = None
+    if bool((merge_lane >= 0).any()):
+        side = torch.sign((merge_lane - s.lane).to(s.y.dtype))
+        edge = torch.where(merge_lane >= 0, side * agg.announce_offset, torch.zeros_like(s.y))
+    steer = _steering(s, p, road, target, edge)
     me, episodes = torch.arange(n).expand(e, n), torch.arange(e)[:, None]
     lanes = torch.stack([s.lane, target], dim=-1)  # [E, V, 2]: the current lane's front, the target lane's
     acc, acc_target = _acceleration(p, road, k, episodes[..., None], me[..., None].expand(e, n, 2),
@@ -617,7 +659,8 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
     return TrafficState(x=x, y=y, heading=heading, speed=speed, lane=lane, target_lane=target, timer=timer + dt,
                         crashed=crashed | hit, impact=impact, has_impact=has_impact, target_speed=s.target_speed,
                         politeness=s.politeness, min_acc_gain=s.min_acc_gain,
-                        max_braking_imposed=s.max_braking_imposed, delta=s.delta, aggressive=s.aggressive)
+                        max_braking_imposed=s.max_braking_imposed, delta=s.delta, aggressive=s.aggressive,
+                        merge_lane=merge_lane, merge_timer=merge_timer)
 
 
 def sample_futures(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, k: int, horizon: int,

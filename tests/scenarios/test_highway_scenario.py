@@ -176,3 +176,36 @@ def test_lane_speed_offsets_shift_the_target_speeds_of_each_lane():
     assert torch.equal(a.x, b.x) and torch.equal(a.lane, b.lane)
     with pytest.raises(ValueError, match="one entry per lane"):
         spawn(road, replace(plain, traits=replace(plain.traits, lane_speed_offset=(1.0,))), noise)
+
+
+def test_an_announced_merge_holds_the_lane_edge_then_changes_lane():
+    from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
+    from scenarios.noise import CounterNoise
+
+    road = HighwayRoad()
+    eager = AggressiveMerge(rate=1000.0, max_braking_imposed=1000.0, min_acc_gain=-10.0)  # fires at once
+    announced = replace(eager, announce_share=1.0, announce_time=1.5, announce_offset=1.0)
+    x, lane = torch.tensor([[100.0, 300.0]]), torch.tensor([[1, 3]])
+    start = make_state(x, lane, torch.full((1, 2), 20.0), road, aggressive=torch.tensor([[True, False]]))
+    now = step(start, road, TrafficConfig(n_vehicles=2, aggressive=eager), CounterNoise(torch.tensor([0])))
+    assert int(now.target_lane[0, 0]) != 1 and int(now.merge_lane[0, 0]) == -1  # highway-env's: at once
+    cfg = TrafficConfig(n_vehicles=2, aggressive=announced)
+    noise, s = CounterNoise(torch.tensor([0])), start
+    s = step(s, road, cfg, noise)
+    wanted = int(s.merge_lane[0, 0])
+    assert wanted in (0, 2) and int(s.target_lane[0, 0]) == 1
+    side = 1.0 if wanted == 2 else -1.0
+    for t in range(1, 15):  # announced for 1.5 s: edging to 1 m off the centre, in its lane
+        noise.step = t
+        s = step(s, road, cfg, noise)
+        assert int(s.lane[0, 0]) == 1 and int(s.target_lane[0, 0]) == 1
+    assert abs(float(s.y[0, 0]) - (4.0 + side * 1.0)) < 0.1
+    noise.step = 15
+    s = step(s, road, cfg, noise)  # 1.5 s: the merge is checked again and goes
+    assert int(s.target_lane[0, 0]) == wanted and int(s.merge_lane[0, 0]) == -1
+    for t in range(16, 40):
+        noise.step = t
+        s = step(s, road, cfg, noise)
+        if int(s.lane[0, 0]) == wanted:
+            break
+    assert int(s.lane[0, 0]) == wanted  # (and, aggressive at 1000 /s, it announces its next merge at once)
