@@ -35,6 +35,7 @@ from .traffic import (
     TrafficConfig,
     TrafficState,
     TraitRanges,
+    idm_acceleration,
     sample_futures,
     spawn,
     step,
@@ -70,7 +71,7 @@ class HighwayConfig:
     route_length: float = 500.0  # [m] driven to succeed
     past_steps: int = 10  # [steps] history given to predictors (1 s), last = current
     future_steps: int = 30  # [steps] prediction horizon (3 s)
-    warmup_steps: int = 20  # [steps] the traffic drives this long (the ego at constant speed) before the start
+    warmup_steps: int = 20  # [steps] the traffic drives this long (the ego by highway-env's IDM) before the start
     max_time: float = 60.0  # [s] timeout
     observe_behind: float = 20.0  # [m] vehicles whose centre is this far behind the ego's front are observed
     observe_ahead: float = 100.0  # [m] ... and this far ahead
@@ -169,10 +170,13 @@ class HighwaySim:
         self.controlled[:, 0] = True
         self.positions: list[Tensor] = []  # [E, V, 2] road frame per step (V = the other vehicles)
         ego_front: list[Tensor] = []
-        coast = torch.zeros(e, self.traffic.x.shape[1], dtype=torch.float64)
+        accel = torch.zeros(e, self.traffic.x.shape[1], dtype=torch.float64)
         for w in range(cfg.warmup_steps):
+            # before the start the ego drives as highway-env's IDM would behind its lead (its target: its start
+            # speed), so that no episode starts with a vehicle cut in just ahead at a speed it cannot shed
+            accel[:, 0] = idm_acceleration(self.traffic, g, cfg.traffic).clamp(cfg.accel_min, cfg.accel_max)
             self.noise.step = -cfg.warmup_steps + w
-            self.traffic = step(self.traffic, g, cfg.traffic, self.noise, self.controlled, coast)
+            self.traffic = step(self.traffic, g, cfg.traffic, self.noise, self.controlled, accel)
             self.positions.append(to_road(self.traffic.position[:, 1:]).to(torch.float32))
             ego_front.append((self.traffic.x[:, 0] + 0.5 * cfg.ego_length).to(torch.float32))
         self.t = 0
@@ -203,6 +207,8 @@ class HighwaySim:
         ego["y"] = torch.full((e, 1), lane_y, dtype=torch.float64)
         ego["heading"] = torch.zeros(e, 1, dtype=torch.float64)
         ego["speed"] = torch.full((e, 1), c.ego_start_speed, dtype=torch.float64)
+        ego["target_speed"] = torch.full((e, 1), c.ego_start_speed, dtype=torch.float64)  # its warm-up IDM's
+        ego["delta"] = torch.full((e, 1), 4.0, dtype=torch.float64)
         ego["lane"] = ego["target_lane"] = torch.full((e, 1), c.ego_lane, dtype=torch.int64)
         ego["timer"] = torch.zeros(e, 1, dtype=torch.float64)
         ego["crashed"] = ego["has_impact"] = ego["aggressive"] = torch.zeros(e, 1, dtype=torch.bool)

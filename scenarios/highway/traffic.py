@@ -663,6 +663,18 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
                         merge_lane=merge_lane, merge_timer=merge_timer)
 
 
+def idm_acceleration(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, vehicle: int = 0) -> Tensor:
+    """The IDM acceleration (its own traits, no clip) of ``vehicle`` behind the vehicle ahead in its lane:
+    [E] m/s^2. What an ``IDMVehicle`` there would command; the scenario drives its ego with it before
+    the start, so that the traffic around the ego starts from a state it could have driven into."""
+    e, _ = state.x.shape
+    front, _ = _neighbours(state, road, cfg.idm)
+    ahead = front[torch.arange(e), vehicle, state.lane[:, vehicle]]  # [E]
+    k, episodes = _Flat(state), torch.arange(e)
+    me = torch.full((e,), vehicle, dtype=torch.int64)
+    return _acceleration(cfg.idm, road, k, episodes, me, ahead, state.delta[:, vehicle])
+
+
 def sample_futures(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, k: int, horizon: int,
                    generator: torch.Generator, controlled: Tensor | None = None) -> Tensor:
     """K sampled futures of every vehicle from ``state``: the oracle.
@@ -685,4 +697,4 @@ def sample_futures(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, k
 
 
 __all__ = ["HighwayRoad", "IDMParams", "Traits", "TraitRanges", "AggressiveMerge", "SpawnConfig", "TrafficConfig",
-           "TrafficState", "closest_lane", "make_state", "spawn", "step", "sample_futures"]
+           "TrafficState", "closest_lane", "make_state", "spawn", "step", "sample_futures", "idm_acceleration"]

@@ -43,6 +43,7 @@ def test_simulation_protocol_shapes_and_the_ego_keeps_its_lane():
     sim = cfg.simulation([1, 2, 3])
     assert isinstance(sim, Simulation) and len(sim.ego_history) == cfg.past_steps
     obs = sim.observe()
+    start_speed = sim.v.clone()
     e, m, p = 3, cfg.traffic.n_vehicles, cfg.past_steps
     assert obs.agents_past.shape == (e, m, p, 2) and obs.mask.shape == (e, m) and obs.ego.shape == (e, 3)
     assert obs.mask.any(dim=1).all()  # traffic around every ego
@@ -53,7 +54,7 @@ def test_simulation_protocol_shapes_and_the_ego_keeps_its_lane():
                                                dtype=torch.float64))
     assert sim.t == 40 and len(sim.ego_history) == p + 40
     running = sim.outcome == RUNNING
-    torch.testing.assert_close(sim.v[running], torch.full((int(running.sum()),), cfg.ego_start_speed))
+    torch.testing.assert_close(sim.v[running], start_speed[running])  # accel 0: the speed it started at
 
 
 def test_an_episode_does_not_depend_on_its_batch():
