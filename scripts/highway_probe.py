@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--traits", default="")
     ap.add_argument("--traffic", default="", help="TrafficConfig fields, e.g. n_vehicles=20")
     ap.add_argument("--refs", default="cv:1,oracle:1,oracle:5")
+    ap.add_argument("--options", default="", help="planner options, e.g. moving_obstacles=1 (idm)")
     args = ap.parse_args()
     cfg = highway_config("test")
     traffic = replace(cfg.traffic, aggressive=replace(cfg.traffic.aggressive, **parse(args.aggressive)),
@@ -52,10 +53,14 @@ def main() -> None:
             name, k = ref.split(":")
             predictor = ConstantVelocityPredictor(cfg) if name == "cv" else OraclePredictor(cfg)
             start = time.perf_counter()
-            points = measure_frontier(cfg, planner, predictor, int(k), speeds, args.episodes, args.seed)
+            options = {key: bool(value) if key == "moving_obstacles" else value
+                       for key, value in parse(args.options).items()}
+            spec = {"name": planner, "config": options}
+            points = measure_frontier(cfg, spec, predictor, int(k), speeds, args.episodes, args.seed)
             wall = time.perf_counter() - start
+            label = planner + ("*" if options else "")  # *: with --options
             for p in points:
-                print(f"{planner:8s} {name:7s} K={k} cruise {p.cruise_speed:5.1f}  speed {p.speed:5.2f}  "
+                print(f"{label:8s} {name:7s} K={k} cruise {p.cruise_speed:5.1f}  speed {p.speed:5.2f}  "
                       f"collisions {100 * p.collisions / p.episodes:5.1f} %  timeouts {p.timeouts:3d}  "
                       f"({wall / len(points):.0f} s/point)", flush=True)
 
