@@ -32,6 +32,9 @@ class IDMConfig:
     moving_obstacles: bool = False
 
 
+_LATER_OPTIONS = {"moving_obstacles": False}  # IDMConfig fields added after the committed stores, at their default
+
+
 class IDMPlanner(Planner):
     """IDM: free-road term towards the cruise speed, interaction term to the closest predicted conflict.
 
@@ -49,7 +52,13 @@ class IDMPlanner(Planner):
         self.config = IDMConfig(**{**asdict(config or IDMConfig()), **overrides})
 
     def spec(self) -> dict[str, Any]:
-        return {"name": "idm", "config": asdict(self.config)}
+        config = asdict(self.config)
+        # options added after stores were committed enter the spec (and so every cell hash and dataset
+        # key) only when set, so the paper's planner keeps the hashes it had
+        for name, default in _LATER_OPTIONS.items():
+            if config[name] == default:
+                del config[name]
+        return {"name": "idm", "config": config}
 
     def compute_plan(self, inp: PlannerInput) -> Tensor:
         """inp -> ``[B]`` acceleration (m/s^2), dtype of ``inp.futures``."""

@@ -63,7 +63,7 @@ def test_a_scenario_version_that_does_not_exist_is_a_clear_error(capsys):
 
 def test_unknown_scenario_lists_known_ones(capsys):
     assert main(["eval", "--scenario", "moon", "--planner", "idm", "--predictor", "oracle", "--episodes", "1"]) == 2
-    assert "known scenarios: jaywalk" in capsys.readouterr().err
+    assert "known scenarios: highway, jaywalk" in capsys.readouterr().err
 
 
 def test_render_gif(tmp_path):

@@ -67,6 +67,16 @@ def test_a_cut_in_is_measured_where_it_enters_with_the_ego_carried_on():
     assert float(planner.plan(away)[0]) == pytest.approx(c.max_accel * (1 - (v / BOX.speed_limit) ** c.delta))
 
 
+def test_the_option_enters_the_spec_only_when_set():
+    from capo.registry import planner_from_spec
+
+    assert "moving_obstacles" not in IDMPlanner().spec()["config"]  # the committed stores' hashes stand
+    spec = IDMPlanner(moving_obstacles=True).spec()
+    assert spec["config"]["moving_obstacles"] is True
+    assert planner_from_spec(spec).config.moving_obstacles is True
+    assert planner_from_spec(IDMPlanner().spec()).config.moving_obstacles is False
+
+
 def test_hostile_inputs_give_finite_controls_and_padding_changes_nothing():
     from dataclasses import replace
 

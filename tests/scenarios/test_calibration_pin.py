@@ -42,7 +42,7 @@ TYPES = (
     PedestrianType(sigma=0.40, commitment=0.04, stop_chance=0.15, cross_propensity=6.0, share=0.10),
 )
 IDM = {"max_accel": 2.0, "comfort_decel": 3.0, "time_headway": 1.0, "min_gap": 2.0, "delta": 4.0,
-       "max_brake": 6.0, "lateral_margin": 0.3}
+       "max_brake": 6.0, "lateral_margin": 0.3, "moving_obstacles": False}
 STOPPER = {"cruise_accel": 1.5, "speed_tolerance": 0.3, "brake_decel": 5.0, "max_brake": 8.0, "stop_gap": 3.0,
            "reaction_time": 0.5, "hold_margin": 10.0, "lateral_margin": 0.3}
 MPC = {"a_min": -8.0, "a_max": 2.0, "j_max": 30.0, "w_speed": 1.0, "w_accel": 0.2, "w_jerk": 0.02,
