@@ -155,7 +155,7 @@ def test_the_smoke_preset_runs_on_the_highway(tmp_path):
 
     out = tmp_path / "store"
     args = ["grid", "--preset", "smoke", "--out", str(out), "--workers", "1", "--quiet", 'scenario="highway"',
-            "frontier.cruise_speeds=[]"]
+            "frontier.cruise_speeds=[]", "collect.oracle_k=1", "diagnose.frames=8"]  # the oracle rollouts cost
     assert main(args) == 0
     with sqlite3.connect(out / "results.sqlite") as db:
         cells = db.execute("select count(*) from runs where status = 'done'").fetchone()[0]
