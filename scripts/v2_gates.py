@@ -1,6 +1,6 @@
 """The gates of jaywalk version 2 (issue 22) from the frontier points of results/calibration/v2/run.sh.
 
-    python scripts/v2_gates.py [results/calibration/v2] [--markdown]
+    python scripts/v2_gates.py [results/calibration/v2] [--plot results/calibration/v2/frontier.png]
 
 Reads every ``<planner>-<predictor>-k<K>-s<seed>-c<cruise>.json`` (one ``capo frontier --json``
 point each), pools the evaluation seeds per (planner, predictor, K, cruise speed) and prints:
@@ -12,6 +12,9 @@ point each), pools the evaluation seeds per (planner, predictor, K, cruise speed
   interpolated linearly between its measured points, never extrapolated), constant velocity's
   collision rate against the oracle's at K = 5 (>= 3x and >= 3 pp) and at K = 1 (>= 2x).
   A speed outside either curve's measured range is reported as such, not as a pass.
+
+``--plot PATH`` also draws the frontier figure: per planner, collision rate (Wilson 95 % bars)
+against mean speed for each reference, the seeds pooled.
 """
 
 from __future__ import annotations
@@ -74,11 +77,44 @@ def at_speed(c: list[tuple[float, float]], target: float) -> float:
     return math.nan
 
 
+def plot(data: dict[tuple[str, str, int], dict[float, dict[str, float]]], path: Path) -> None:
+    """One panel per planner: each reference's collision rate against its mean speed, 95 % Wilson bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    planners = sorted({p for p, _, _ in data})
+    fig, axes = plt.subplots(1, len(planners), figsize=(4.2 * len(planners), 3.4), sharey=True, squeeze=False)
+    for ax, planner in zip(axes[0], planners):
+        for (name, predictor, k), points in sorted(data.items()):
+            if name != planner:
+                continue
+            rows = sorted(points.values(), key=lambda q: q["speed_sum"] / q["episodes"])
+            speed = [q["speed_sum"] / q["episodes"] for q in rows]
+            rate = [100 * q["collisions"] / q["episodes"] for q in rows]
+            bounds = [wilson(int(q["collisions"]), int(q["episodes"])) for q in rows]
+            err = [[r - 100 * lo for r, (lo, _) in zip(rate, bounds)],
+                   [100 * hi - r for r, (_, hi) in zip(rate, bounds)]]
+            ax.errorbar(speed, rate, yerr=err, marker="o", capsize=3, label=f"{predictor} K={k}")
+        ax.set_title(planner)
+        ax.set_xlabel("mean speed [m/s]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("collisions [% of episodes]")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", nargs="?", default="results/calibration/v2")
+    ap.add_argument("--plot", type=Path, default=None, help="also write the frontier figure here (PNG)")
     args = ap.parse_args()
     data = load(Path(args.root))
+    if args.plot is not None:
+        plot(data, args.plot)
     planners = sorted({p for p, _, _ in data})
     print("| planner | predictor | cruise m/s | seeds | episodes | mean speed m/s | collisions [95 % CI] | success "
           "| timeouts |")
