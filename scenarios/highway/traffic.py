@@ -127,6 +127,9 @@ class AggressiveMerge:
     # the vehicle holds ``announce_offset`` metres off its lane's centre towards the new lane (a
     # driver edging to the line); then it merges if the check still accepts (else it returns to
     # its lane's centre). The pending merge is hidden state (the oracle knows it).
+    # [m] when set, the aggressive check's safety criterion is a bumper-to-bumper gap of at least this to
+    # the new follower and leader instead of max_braking_imposed (a driver who takes any gap that fits)
+    min_front_gap: float | None = None
     announce_share: float = 0.0  # [-]
     announce_time: float = 1.5  # [s]
     announce_offset: float = 1.0  # [m]
@@ -377,12 +380,15 @@ def _neighbours(s: TrafficState, road: HighwayRoad, p: IDMParams) -> tuple[Tenso
 
 
 def _mobil(s: TrafficState, road: HighwayRoad, p: IDMParams, k: _Flat, front: Tensor, rear: Tensor,
-           rows: tuple[Tensor, Tensor], max_braking: Tensor, min_gain: Tensor) -> Tensor:
+           rows: tuple[Tensor, Tensor], max_braking: Tensor, min_gain: Tensor,
+           min_gap: Tensor | None = None) -> Tensor:
     """``IDMVehicle.mobil`` for the left (lane - 1) and right (lane + 1) lane of the vehicles ``rows``
     (episode, vehicle) ``[N]`` each: ``[N, 2]`` bool.
 
     Also checks what ``change_lane_policy`` checks first: the lane exists and is reachable, the vehicle
-    moves. front, rear: :func:`_neighbours`; max_braking, min_gain: ``[N]`` thresholds.
+    moves. front, rear: :func:`_neighbours`; max_braking, min_gain: ``[N]`` thresholds. min_gap: ``[N]``
+    m or None: where finite, the safety criterion is instead a bumper-to-bumper gap of at least that
+    to the new follower and the new leader (an aggressive merge that ignores the braking it imposes).
     """
     ep, me = rows
     lane = s.lane[ep, me]
@@ -404,6 +410,12 @@ def _mobil(s: TrafficState, road: HighwayRoad, p: IDMParams, k: _Flat, front: Te
     accs = _acceleration(p, road, k, ep[:, None], egos, fronts, s.delta[ep, me][:, None])
     new_fol_a, new_fol_pred_a, self_pred_a, self_a, old_fol_a, old_fol_pred_a = accs.unbind(0)
     safe = ~(new_fol_pred_a < -max_braking[:, None])
+    if min_gap is not None:
+        x_me = s.x[ep, me][:, None]
+        gap_behind = torch.where(new_fol < k.n, x_me - k.take(k.x, k.at(ep[:, None], new_fol)) - p.length, math.inf)
+        gap_ahead = torch.where(new_prec < k.n, k.take(k.x, k.at(ep[:, None], new_prec)) - x_me - p.length, math.inf)
+        by_gap = (gap_behind >= min_gap[:, None]) & (gap_ahead >= min_gap[:, None])
+        safe = torch.where(torch.isfinite(min_gap)[:, None], by_gap, safe)
     politeness = s.politeness[ep, me][:, None]
     jerk = self_pred_a - self_a + politeness * (new_fol_pred_a - new_fol_a + old_fol_pred_a - old_fol_a)
     gain = ~(jerk < min_gain[:, None])
@@ -599,7 +611,10 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
     target, merge_lane, merge_timer = s.target_lane, s.merge_lane, s.merge_timer
     if bool(check.any()):
         rows = check.nonzero(as_tuple=True)
-        ok = _mobil(s, road, p, k, front, rear, rows, max_braking[rows], min_gain[rows])
+        gap_rule = None
+        if agg.min_front_gap is not None:
+            gap_rule = torch.where(fire[rows], agg.min_front_gap, math.inf).to(s.x.dtype)
+        ok = _mobil(s, road, p, k, front, rear, rows, max_braking[rows], min_gain[rows], gap_rule)
         lane = s.lane[rows]
         new = torch.where(ok[:, 1], lane + 1, torch.where(ok[:, 0], lane - 1, lane))  # right is tried last: wins
         if agg.announce_share > 0:  # an aggressive merge is announced first: pending, the target unchanged
@@ -614,7 +629,9 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
         rows = commit.nonzero(as_tuple=True)
         ok = _mobil(s, road, p, k, front, rear, rows, torch.full((len(rows[0]),), agg.max_braking_imposed,
                                                                  dtype=s.x.dtype),
-                    torch.full((len(rows[0]),), agg.min_acc_gain, dtype=s.x.dtype))
+                    torch.full((len(rows[0]),), agg.min_acc_gain, dtype=s.x.dtype),
+                    None if agg.min_front_gap is None else torch.full((len(rows[0]),), agg.min_front_gap,
+                                                                      dtype=s.x.dtype))
         lane, wanted = s.lane[rows], s.merge_lane[rows]
         go = torch.where(wanted > lane, ok[:, 1], ok[:, 0]) & ((wanted - lane).abs() == 1)
         target = target.index_put(rows, torch.where(go, wanted, target[rows]))

@@ -210,3 +210,21 @@ def test_an_announced_merge_holds_the_lane_edge_then_changes_lane():
         if int(s.lane[0, 0]) == wanted:
             break
     assert int(s.lane[0, 0]) == wanted  # (and, aggressive at 1000 /s, it announces its next merge at once)
+
+
+@pytest.mark.parametrize("bumper_gap, merges", [(2.0, False), (4.0, True)])
+def test_an_aggressive_merge_with_a_front_gap_rule_takes_any_gap_that_fits(bumper_gap, merges):
+    from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
+    from scenarios.noise import CounterNoise
+
+    road = HighwayRoad()
+    rule = AggressiveMerge(rate=1000.0, min_acc_gain=-1e9, min_front_gap=3.0)  # fires at once, any gain
+    x = torch.tensor([[100.0, 100.0 + 5.0 + bumper_gap]])  # the other one just ahead in the lane to the right
+    start = make_state(x, torch.tensor([[0, 1]]), torch.full((1, 2), 20.0), road,
+                       aggressive=torch.tensor([[True, False]]))
+    s = step(start, road, TrafficConfig(n_vehicles=2, aggressive=rule), CounterNoise(torch.tensor([0])))
+    assert (int(s.target_lane[0, 0]) == 1) is merges
+    # MOBIL's braking rule guards only the new follower (none here): it takes even the 2 m gap ahead
+    braking = replace(rule, min_front_gap=None)
+    s = step(start, road, TrafficConfig(n_vehicles=2, aggressive=braking), CounterNoise(torch.tensor([0])))
+    assert int(s.target_lane[0, 0]) == 1
