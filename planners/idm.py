@@ -110,4 +110,4 @@ class IDMPlanner(Planner):
         s_star = c.min_gap + ego_v * c.time_headway + ego_v * (ego_v - v_agent) / (
             2.0 * (c.max_accel * c.comfort_decel) ** 0.5)
         ratio = torch.where(has, (s_star.clamp_min(0.0) / s) ** 2, torch.zeros_like(s))
-        return ratio.flatten(1).amax(1) if ratio.shape[1] else torch.zeros_like(v)
+        return ratio.flatten(1).amax(1)  # N >= 1 here: an empty scene returned above
