@@ -109,9 +109,27 @@ class FrontierGridConfig:
     # [m/s] where extra_k_learned is measured, each a cruise speed or the limit; empty = every one
     extra_k_speeds: tuple[float, ...] = ()
     extra_k_oracle: tuple[int, ...] = ()  # [samples] besides eval.k_oracle for the oracle, at every cruise speed
+    # [m/s] more cruise speeds for one arm of one planner, at the arm's own K (``[frontier.extra_speeds]``,
+    # ``"idm/nll" = [8.5]``): an arm that drives much faster than another needs points lower down
+    # for the two curves to share a speed range, without measuring every arm there.
+    extra_speeds: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for where, speeds in (("cruise_speeds", self.cruise_speeds), ("extra_k_speeds", self.extra_k_speeds)):
+        tidy = {}
+        for key, speeds in self.extra_speeds.items():
+            planner, slash, arm = str(key).partition("/")
+            if not (slash and planner and arm):
+                raise ValueError(f"extra_speeds keys are 'planner/objective', got {key!r}")
+            if isinstance(speeds, (int, float)) and not isinstance(speeds, bool):
+                speeds = [speeds]
+            if not isinstance(speeds, (list, tuple)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in speeds):
+                raise ValueError(f"extra_speeds[{key!r}] must be a list of speeds (m/s), got {speeds!r}")
+            tidy[key] = tuple(float(v) for v in speeds)
+        object.__setattr__(self, "extra_speeds", tidy)
+        every_extra = [v for speeds in tidy.values() for v in speeds]
+        for where, speeds in (("cruise_speeds", self.cruise_speeds), ("extra_k_speeds", self.extra_k_speeds),
+                              ("extra_speeds", every_extra)):
             bad = [s for s in speeds if not (math.isfinite(s) and s > 0.0)]
             if bad:
                 raise ValueError(f"{where} must be positive and finite (m/s), got {bad[0]!r}")
@@ -229,7 +247,7 @@ class GridConfig:
                 raise ConfigError(f"field {where!r}: {exc}") from None
 
     def _validate_frontier(self) -> None:
-        from capo.registry import OBJECTIVES, PREDICTORS, UnknownNameError
+        from capo.registry import OBJECTIVES, PLANNERS, PREDICTORS, UnknownNameError
 
         f = self.frontier
         # A name the grid does not run is fine (a narrowed preset keeps its frontier); it must be registered.
@@ -240,15 +258,24 @@ class GridConfig:
                     registry.get(name)
                 except UnknownNameError as exc:
                     raise ConfigError(f"field {where!r}: {exc}") from None
+        for key in f.extra_speeds:
+            planner, _, arm = key.partition("/")
+            try:
+                PLANNERS.get(planner)
+                (PREDICTORS if arm in PREDICTORS.names() else OBJECTIVES).get(arm)
+            except UnknownNameError as exc:
+                raise ConfigError(f"field 'frontier.extra_speeds.{key}': {exc}") from None
         if f.cruise_speeds:
             from capo.evaluate import road_spec
             from capo.scenarios import scenario_config
 
             limit = road_spec(scenario_config(self.scenario, "test")).speed_limit
-            above = [s for s in f.cruise_speeds if s > limit]
-            if above:
-                raise ConfigError(f"field 'frontier.cruise_speeds': {above[0]:g} m/s is above the road's limit "
-                                  f"{limit:g} m/s (scenario {self.scenario!r})")
+            for where, speeds in (("frontier.cruise_speeds", f.cruise_speeds),
+                                  *((f"frontier.extra_speeds.{k}", v) for k, v in f.extra_speeds.items())):
+                above = [s for s in speeds if s > limit]
+                if above:
+                    raise ConfigError(f"field {where!r}: {above[0]:g} m/s is above the road's limit "
+                                      f"{limit:g} m/s (scenario {self.scenario!r})")
             stray = [s for s in f.extra_k_speeds if s not in f.cruise_speeds and s != limit]
             if stray:
                 raise ConfigError(f"field 'frontier.extra_k_speeds': {stray[0]:g} m/s is neither a cruise speed "

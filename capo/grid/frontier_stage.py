@@ -79,7 +79,8 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
     Trained arms (``frontier.objectives`` the grid runs, default all) at their ``eval.k_learned`` at
     every cruise speed and the road's limit (the cell itself), and at each ``extra_k_learned`` at
     ``extra_k_speeds``; baselines (``frontier.baselines`` the grid runs, default all) at their own K
-    at every speed, the oracle also at each ``extra_k_oracle``. Order: the cells' own K before the
+    at every speed, the oracle also at each ``extra_k_oracle``; an arm named in ``extra_speeds``
+    (``"planner/objective"``) also at those speeds, at its own K. Order: the cells' own K before the
     extra K, then planner, arm (the order of ``frontier.objectives``, then the baselines), seed and
     speed, so that an interrupted run has the headline points first.
     """
@@ -94,7 +95,7 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
         if cell.objective not in arms:
             continue
         own, every = _cell_k(cell), {*f.cruise_speeds, limits[cell.scenario]}
-        ks = [(own, every)]
+        ks = [(own, every | set(f.extra_speeds.get(f"{cell.planner}/{cell.objective}", ())))]
         if cell.kind == "trained":
             ks += [(k, set(f.extra_k_speeds) or every) for k in f.extra_k_learned if k != own]
         elif cell.objective == "oracle":

@@ -49,6 +49,29 @@ def test_plan_points_covers_each_arm_speed_and_k_in_headline_order():
     assert [p.cell.objective for p in points[:2]] == ["nll", "nll"]
 
 
+def test_extra_speeds_add_points_for_one_arm_of_one_planner_only():
+    cfg = load_grid_config("smoke", [*WITH_ORACLE, "frontier.extra_speeds={\"idm/nll\" = [8.5, 10]}"])
+    assert cfg.frontier.extra_speeds == {"idm/nll": (8.5, 10.0)}
+    base = load_grid_config("smoke", WITH_ORACLE)
+    extra = {(p.cell.objective, p.cruise_speed, p.k) for p in plan_points(cfg, cell_configs(cfg))} - {
+        (p.cell.objective, p.cruise_speed, p.k) for p in plan_points(base, cell_configs(base))}
+    assert extra == {("nll", 8.5, 1), ("nll", 10.0, 1)}  # the arm's own K only; no other arm
+
+
+@pytest.mark.parametrize("value, says", [
+    ("{\"idm\" = [8.5]}", "'planner/objective'"),
+    ("{\"idm/nll\" = \"fast\"}", "list of speeds"),
+    ("{\"idm/nll\" = [-1.0]}", "positive and finite"),
+    ("{\"idm/nll\" = [99.0]}", "above the road's limit"),
+    ("{\"idm/no_such_arm\" = [8.5]}", "no_such_arm"),
+    ("{\"no_such_planner/nll\" = [8.5]}", "no_such_planner"),
+])
+def test_a_malformed_extra_speeds_entry_names_the_field(value, says):
+    with pytest.raises(ConfigError, match="extra_speeds") as info:
+        load_grid_config("smoke", [f"frontier.extra_speeds={value}"])
+    assert says in str(info.value)
+
+
 def test_frontier_points_are_stored_with_the_cells_episodes(frontier_grid):
     out, cfg, summary = frontier_grid
     assert summary.frontier_failed == [] and summary.failed == []
