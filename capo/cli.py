@@ -276,6 +276,18 @@ def cmd_sweep_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_frontier_sweep(args: argparse.Namespace) -> int:
+    from capo.frontier import parse_cruise_speeds
+    from capo.report.frontier_sweep import write_sweep
+
+    targets = parse_cruise_speeds(args.targets, "--targets") if args.targets else None
+    print(write_sweep(args.stores, Path(args.out), field=args.field, planner=args.planner, arm=args.arm,
+                      reference=args.reference, k=args.k, targets=targets, baseline=args.baseline,
+                      resamples=args.resamples, seed=args.seed, level=args.level))
+    print(f"wrote {args.out}/frontier_sweep.md, frontier_sweep.json, frontier_sweep.png")
+    return 0
+
+
 def cmd_option_effect(args: argparse.Namespace) -> int:
     from capo.report.markdown import md_table
     from capo.report.option_effect import effect_summary, effect_table, option_effects
@@ -344,6 +356,28 @@ def _add_study_commands(sub: Any) -> None:
     r.add_argument("--level", type=float, default=0.95)
     r.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     r.set_defaults(func=cmd_sweep_report)
+
+    from capo.report.frontier_sweep import ARM as SWEEP_ARM
+    from capo.report.frontier_sweep import FIELD, PLANNER
+    from capo.report.frontier_sweep import REFERENCE as SWEEP_REFERENCE
+
+    p = sub.add_parser("frontier-sweep", help="a config field swept across stores (e.g. train.hidden: the capacity "
+                                              "sweep): an arm against its reference at matched speed per value, "
+                                              "and each value's gain against the baseline value's")
+    p.add_argument("stores", nargs="+", help="store directories (or results.sqlite files) with frontier rows")
+    p.add_argument("--out", required=True)
+    p.add_argument("--field", default=FIELD, help="the dotted cell-config field that differs between the values")
+    p.add_argument("--planner", default=PLANNER)
+    p.add_argument("--arm", default=SWEEP_ARM)
+    p.add_argument("--reference", default=SWEEP_REFERENCE)
+    p.add_argument("--k", type=int, default=1, help="test-time samples of the compared points")
+    p.add_argument("--targets", default="", help="matched speeds in m/s, comma-separated (default: inside every "
+                                                 "value's curves)")
+    p.add_argument("--baseline", default=None, help="the value the gains are compared against (default: the last)")
+    p.add_argument("--resamples", type=int, default=2000)
+    p.add_argument("--level", type=float, default=0.95)
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.set_defaults(func=cmd_frontier_sweep)
 
     p = sub.add_parser("option-effect", help="what an option changed: two stores of one grid, paired arm by arm "
                                              "(new - old on the same seeds and test episodes)")

@@ -42,16 +42,16 @@ class FrontierPoint:
         return asdict(self)
 
 
-def parse_cruise_speeds(text: str) -> list[float]:
-    """``"10,13,16"`` -> ``[10.0, 13.0, 16.0]`` m/s; a clear ``ValueError`` for anything else."""
+def parse_cruise_speeds(text: str, option: str = "--cruise") -> list[float]:
+    """``"10,13,16"`` -> ``[10.0, 13.0, 16.0]`` m/s; a clear ``ValueError`` (naming ``option``) for anything else."""
     speeds = []
     for part in text.split(","):
         try:
             speed = float(part)
         except ValueError:
-            raise ValueError(f"--cruise must be comma-separated speeds in m/s (e.g. 10,13,16), got {text!r}") from None
+            raise ValueError(f"{option} must be comma-separated speeds in m/s (e.g. 10,13,16), got {text!r}") from None
         if not math.isfinite(speed) or speed <= 0.0:
-            raise ValueError(f"--cruise speeds must be positive and finite (m/s), got {part.strip()!r} in {text!r}")
+            raise ValueError(f"{option} speeds must be positive and finite (m/s), got {part.strip()!r} in {text!r}")
         speeds.append(speed)
     return speeds
 

@@ -497,7 +497,7 @@ def seed_mean(x: np.ndarray, w: np.ndarray, strict: bool) -> np.ndarray:
     return np.where(total > 0, out, np.nan)
 
 
-def _estimate(values: np.ndarray, level: float) -> Estimate:
+def estimate(values: np.ndarray, level: float) -> Estimate:
     """[1 + B] (measured, replicates) -> Estimate with the percentile interval of the finite replicates."""
     reps = values[1:]
     ok = np.isfinite(reps)
@@ -516,7 +516,7 @@ def arm_curves(boot: FrontierBootstrap, level: float = 0.95) -> tuple[ArmCurve, 
         means = [seed_mean(pts[q], w, strict=False) for q in range(len(QUANTITIES))]  # each [1 + B, C]
         measured = np.isfinite(a.values[0])  # [S, C, E]
         points = tuple(CurvePoint(c, int(measured[:, i].any(axis=1).sum()), int(measured[:, i].any(axis=0).sum()),
-                                  *(_estimate(means[q][:, i], level) for q in (_SPEED, *range(len(RATES)))))
+                                  *(estimate(means[q][:, i], level) for q in (_SPEED, *range(len(RATES)))))
                        for i, c in enumerate(a.cruise_speeds))
         per_seed = tuple(SeedCurve(s, a.cruise_speeds, *(tuple(map(float, pts[q][0, i]))
                                                           for q in (_SPEED, *range(len(RATES)))))
@@ -538,8 +538,8 @@ def _check(boot: FrontierBootstrap, *arms: ArmKey) -> None:
 def _matched(arm: ArmKey, reference: ArmKey, given: str, target: float, quantity: str,
              per_arm: Mapping[ArmKey, tuple[np.ndarray, np.ndarray, tuple[str, ...]]], level: float) -> Matched:
     (a, amb_a, out_a), (r, amb_r, out_r) = per_arm[arm], per_arm[reference]
-    return Matched(arm, reference, given, float(target), quantity, _estimate(a, level), _estimate(r, level),
-                   _estimate(a - r, level), int((~np.isfinite(a[1:])).sum()), int((~np.isfinite(r[1:])).sum()),
+    return Matched(arm, reference, given, float(target), quantity, estimate(a, level), estimate(r, level),
+                   estimate(a - r, level), int((~np.isfinite(a[1:])).sum()), int((~np.isfinite(r[1:])).sum()),
                    int((amb_a[1:] | amb_r[1:]).sum()), out_a + out_r)
 
 
@@ -553,15 +553,23 @@ def matched_at_speed(boot: FrontierBootstrap, arm: ArmKey, reference: ArmKey, ta
     if quantity not in RATES:
         raise ValueError(f"a rate is compared at matched speed ({', '.join(RATES)}), got {quantity!r}")
     _check(boot, arm, reference)
-    per_arm = {}
-    for key in dict.fromkeys((arm, reference)):
-        pts = boot.points[key]
-        v, amb = first_crossing(pts[_SPEED], pts[QUANTITIES.index(quantity)], target)  # [1 + B, S]
-        seeds = boot.data.arms[key].seeds
-        missed = tuple(f"{key.objective} seed {s}" for s, ok in zip(seeds, np.isfinite(v[0])) if not ok)
-        per_arm[key] = (seed_mean(v, boot.weights[key], strict=True), (amb & (boot.weights[key] > 0)).any(axis=1),
-                        missed)
+    per_arm = {key: rate_at_speed(boot, key, target, quantity) for key in dict.fromkeys((arm, reference))}
     return _matched(arm, reference, "speed", target, quantity, per_arm, level)
+
+
+def rate_at_speed(boot: FrontierBootstrap, arm: ArmKey, target: float, quantity: str = "collision"
+                  ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """One arm's ``quantity`` at mean speed ``target`` [m/s], measured and per replicate.
+
+    Returns (values [1 + B]: the seed-weighted mean of each seed's interpolated rate, NaN where a
+    drawn seed's curve misses the target; ambiguous [1 + B] bool: a drawn seed's curve crosses the
+    target again with another value; the measured seed curves that miss it, as printed).
+    """
+    pts = boot.points[arm]
+    v, amb = first_crossing(pts[_SPEED], pts[QUANTITIES.index(quantity)], target)  # [1 + B, S]
+    seeds = boot.data.arms[arm].seeds
+    missed = tuple(f"{arm.objective} seed {s}" for s, ok in zip(seeds, np.isfinite(v[0])) if not ok)
+    return seed_mean(v, boot.weights[arm], strict=True), (amb & (boot.weights[arm] > 0)).any(axis=1), missed
 
 
 def matched_at_rate(boot: FrontierBootstrap, arm: ArmKey, reference: ArmKey, target: float,

@@ -223,7 +223,7 @@ def test_grid_help_lists_every_override_field(capsys):
 
 
 @pytest.mark.parametrize("command", [["sweep", "run"], ["sweep", "report"], ["option-effect"], ["compare-stores"],
-                                     ["speed-adjusted"]])
+                                     ["speed-adjusted"], ["frontier-sweep"]])
 def test_study_commands_have_help(command, capsys):
     with pytest.raises(SystemExit) as stop:
         main([*command, "--help"])

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,10 +112,15 @@ def _flatten(config: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tu
 
 def protocol_differences(cells: Sequence[StoredCell]) -> list[str]:
     """Config fields (beyond seed, objective and max_frames) on which a planner's cells disagree."""
-    flat = [_flatten(c.config) for c in cells]
+    return config_differences([c.config for c in cells], _VARYING)
+
+
+def config_differences(configs: Sequence[Mapping[str, Any]], varying: Collection[tuple[str, ...]]) -> list[str]:
+    """Dotted config fields, other than ``varying`` (key tuples), on which ``configs`` disagree, with their values."""
+    flat = [_flatten(c) for c in configs]
     out = []
     for key in sorted(set().union(*flat)) if flat else []:
-        if key in _VARYING:
+        if key in varying:
             continue
         values = {repr(f.get(key)) for f in flat}
         if len(values) > 1:

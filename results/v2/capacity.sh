@@ -6,6 +6,7 @@
 # content-keyed expert data are the same for every width (collection does not depend on the model),
 # so only pretraining, training and evaluation run. Resumes: rerun it. Run after results/v2/run.sh
 # has collected idm's data (else each store collects it afresh into the shared folder).
+# The last step writes results/v2/capacity/frontier_sweep.{md,json,png}.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 mkdir -p results/v2/datasets
@@ -18,3 +19,7 @@ for hidden in 16 32; do
       'objectives=["nll","cf_max"]' 'baselines=[]' "train.hidden=$hidden" \
       'frontier.objectives=["nll","cf_max"]' 'frontier.baselines=[]'
 done
+# The sweep at matched speed: nll and cf_max per width (16, 32 and the paper store's 64) in one bootstrap,
+# each width's cf_max − nll and its gain against width 64's (capo.report.frontier_sweep).
+python -m capo.cli frontier-sweep results/v2/capacity-h16 results/v2/capacity-h32 results/v2 \
+  --field train.hidden --planner idm --arm cf_max --reference nll --out results/v2/capacity
