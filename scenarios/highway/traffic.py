@@ -130,6 +130,11 @@ class AggressiveMerge:
     # [m] when set, the aggressive check's safety criterion is a bumper-to-bumper gap of at least this to
     # the new follower and leader instead of max_braking_imposed (a driver who takes any gap that fits)
     min_front_gap: float | None = None
+    # [m] when set, an announced merge commits at the end of its announcement if a bumper-to-bumper
+    # gap of at least this fits to the new follower and leader, whatever the braking it imposes or
+    # its gain (a driver who has decided); None: the announcement's own check again. A follower who
+    # saw it coming has opened the gap; one who did not finds the merger in front of its bumper.
+    commit_gap: float | None = None
     announce_share: float = 0.0  # [-]
     announce_time: float = 1.5  # [s]
     announce_offset: float = 1.0  # [m]
@@ -625,13 +630,17 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
             new = torch.where(announce, lane, new)
         target = target.index_put(rows, new)
     commit = pending & (s.merge_timer >= agg.announce_time)
-    if bool(commit.any()):  # the announced merges that are due: checked again with the aggressive thresholds
+    if bool(commit.any()):  # the announced merges that are due: checked again (aggressive thresholds or commit_gap)
         rows = commit.nonzero(as_tuple=True)
-        ok = _mobil(s, road, p, k, front, rear, rows, torch.full((len(rows[0]),), agg.max_braking_imposed,
-                                                                 dtype=s.x.dtype),
-                    torch.full((len(rows[0]),), agg.min_acc_gain, dtype=s.x.dtype),
-                    None if agg.min_front_gap is None else torch.full((len(rows[0]),), agg.min_front_gap,
-                                                                      dtype=s.x.dtype))
+
+        def each(value: float) -> Tensor:
+            return torch.full((len(rows[0]),), value, dtype=s.x.dtype)
+
+        if agg.commit_gap is not None:  # decided: any gap that fits, no braking or gain criterion
+            ok = _mobil(s, road, p, k, front, rear, rows, each(math.inf), each(-math.inf), each(agg.commit_gap))
+        else:
+            ok = _mobil(s, road, p, k, front, rear, rows, each(agg.max_braking_imposed), each(agg.min_acc_gain),
+                        None if agg.min_front_gap is None else each(agg.min_front_gap))
         lane, wanted = s.lane[rows], s.merge_lane[rows]
         go = torch.where(wanted > lane, ok[:, 1], ok[:, 0]) & ((wanted - lane).abs() == 1)
         target = target.index_put(rows, torch.where(go, wanted, target[rows]))

@@ -212,6 +212,34 @@ def test_an_announced_merge_holds_the_lane_edge_then_changes_lane():
     assert int(s.lane[0, 0]) == wanted  # (and, aggressive at 1000 /s, it announces its next merge at once)
 
 
+@pytest.mark.parametrize("commit_gap, merges", [(None, False), (1.0, True), (6.0, False)])
+def test_a_committed_announced_merge_takes_the_gap_left_at_its_end(commit_gap, merges):
+    """Announced with 8 m free ahead of the ego; the ego closes in at 5 m/s for 1.5 s (3 m bumper gap left at the
+    end). The announcement's own check (8 m) refuses it then; a commit gap of 1 m lets it go, one of 6 m not."""
+    from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
+    from scenarios.noise import CounterNoise
+
+    road = HighwayRoad()
+    rule = AggressiveMerge(rate=1000.0, min_acc_gain=-1e9, min_front_gap=8.0, announce_share=1.0, announce_time=1.5,
+                           commit_gap=commit_gap)
+    # vehicle 0 (aggressive, the rightmost lane) 5 + 10.5 m ahead of vehicle 1 (the ego's role, the lane to its
+    # left, 5 m/s faster, driven from outside at constant speed)
+    x = torch.tensor([[115.5, 100.0]])
+    start = make_state(x, torch.tensor([[3, 2]]), torch.tensor([[15.0, 20.0]]), road,
+                       aggressive=torch.tensor([[True, False]]))
+    cfg = TrafficConfig(n_vehicles=2, aggressive=rule)
+    controlled, accel = torch.tensor([[False, True]]), torch.zeros(1, 2, dtype=torch.float64)
+    noise, s = CounterNoise(torch.tensor([0])), start
+    s = step(s, road, cfg, noise, controlled, accel)
+    assert int(s.merge_lane[0, 0]) == 2  # announced towards the ego's lane (10.5 m >= 8 m)
+    for t in range(1, 16):
+        noise.step = t
+        s = step(s, road, cfg, noise, controlled, accel)
+    gap = float(s.x[0, 0] - s.x[0, 1]) - 5.0
+    assert 1.0 < gap < 6.0
+    assert (int(s.target_lane[0, 0]) == 2) is merges and int(s.merge_lane[0, 0]) == -1
+
+
 @pytest.mark.parametrize("bumper_gap, merges", [(2.0, False), (4.0, True)])
 def test_an_aggressive_merge_with_a_front_gap_rule_takes_any_gap_that_fits(bumper_gap, merges):
     from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
