@@ -135,6 +135,10 @@ class AggressiveMerge:
     # its gain (a driver who has decided); None: the announcement's own check again. A follower who
     # saw it coming has opened the gap; one who did not finds the merger in front of its bumper.
     commit_gap: float | None = None
+    # True: an aggressive merge (and its commit) is accepted only into a gap whose new follower is a
+    # vehicle driven from outside (``step(controlled=...)``: the ego): cut-ins in front of the ego,
+    # the rest of the traffic changing lanes by MOBIL alone (no jams of merges among themselves)
+    ahead_of_controlled_only: bool = False
     announce_share: float = 0.0  # [-]
     announce_time: float = 1.5  # [s]
     announce_offset: float = 1.0  # [m]
@@ -427,6 +431,18 @@ def _mobil(s: TrafficState, road: HighwayRoad, p: IDMParams, k: _Flat, front: Te
     return exists & reachable & moving & safe & gain
 
 
+def _follower_controlled(s: TrafficState, road: HighwayRoad, rear: Tensor, rows: tuple[Tensor, Tensor],
+                         controlled: Tensor | None) -> Tensor:
+    """Whether the new follower in the left / right lane of the vehicles ``rows`` is driven from outside: [N, 2]."""
+    ep, me = rows
+    if controlled is None:
+        return torch.zeros(len(ep), 2, dtype=torch.bool)
+    side = (s.lane[ep, me][:, None] + torch.tensor([-1, 1])).clamp(0, road.n_lanes - 1)
+    follower = rear[ep, me].gather(1, side)  # [N, 2] vehicle index, V: none
+    padded = torch.cat([controlled, torch.zeros_like(controlled[:, :1])], dim=1)  # column V: no vehicle
+    return padded[ep[:, None], follower]
+
+
 def _aborts(s: TrafficState, k: _Flat, p: IDMParams, changing: Tensor, chosen: Tensor) -> Tensor:
     """Which changing vehicles abort their lane change (``change_lane_policy``'s first branch): [E, V] bool.
 
@@ -620,6 +636,8 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
         if agg.min_front_gap is not None:
             gap_rule = torch.where(fire[rows], agg.min_front_gap, math.inf).to(s.x.dtype)
         ok = _mobil(s, road, p, k, front, rear, rows, max_braking[rows], min_gain[rows], gap_rule)
+        if agg.ahead_of_controlled_only:
+            ok = ok & ~(fire[rows][:, None] & ~_follower_controlled(s, road, rear, rows, controlled))
         lane = s.lane[rows]
         new = torch.where(ok[:, 1], lane + 1, torch.where(ok[:, 0], lane - 1, lane))  # right is tried last: wins
         if agg.announce_share > 0:  # an aggressive merge is announced first: pending, the target unchanged
@@ -641,6 +659,8 @@ def step(state: TrafficState, road: HighwayRoad, cfg: TrafficConfig, noise: Nois
         else:
             ok = _mobil(s, road, p, k, front, rear, rows, each(agg.max_braking_imposed), each(agg.min_acc_gain),
                         None if agg.min_front_gap is None else each(agg.min_front_gap))
+        if agg.ahead_of_controlled_only:
+            ok = ok & _follower_controlled(s, road, rear, rows, controlled)
         lane, wanted = s.lane[rows], s.merge_lane[rows]
         go = torch.where(wanted > lane, ok[:, 1], ok[:, 0]) & ((wanted - lane).abs() == 1)
         target = target.index_put(rows, torch.where(go, wanted, target[rows]))

@@ -240,6 +240,22 @@ def test_a_committed_announced_merge_takes_the_gap_left_at_its_end(commit_gap, m
     assert (int(s.target_lane[0, 0]) == 2) is merges and int(s.merge_lane[0, 0]) == -1
 
 
+@pytest.mark.parametrize("follower_controlled", [True, False])
+def test_merges_ahead_of_controlled_only_cut_in_in_front_of_the_ego_alone(follower_controlled):
+    from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
+    from scenarios.noise import CounterNoise
+
+    road = HighwayRoad()
+    rule = AggressiveMerge(rate=1000.0, min_acc_gain=-1e9, min_front_gap=5.0, ahead_of_controlled_only=True)
+    x = torch.tensor([[115.0, 100.0]])  # vehicle 0 in the rightmost lane, 10 m bumper gap ahead of vehicle 1
+    start = make_state(x, torch.tensor([[3, 2]]), torch.tensor([[20.0, 20.0]]), road,
+                       aggressive=torch.tensor([[True, False]]))
+    controlled = torch.tensor([[False, follower_controlled]])
+    s = step(start, road, TrafficConfig(n_vehicles=2, aggressive=rule), CounterNoise(torch.tensor([0])), controlled,
+             torch.zeros(1, 2, dtype=torch.float64))
+    assert (int(s.target_lane[0, 0]) == 2) is follower_controlled
+
+
 @pytest.mark.parametrize("bumper_gap, merges", [(2.0, False), (4.0, True)])
 def test_an_aggressive_merge_with_a_front_gap_rule_takes_any_gap_that_fits(bumper_gap, merges):
     from scenarios.highway.traffic import HighwayRoad, TrafficConfig, make_state, step
