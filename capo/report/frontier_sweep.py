@@ -76,7 +76,7 @@ def sweep_rows(stores: Sequence[str | Path], field: str = FIELD, planner: str = 
     value of ``field`` (:func:`arm_name`). Returns (rows, the values found in ascending order, notes)."""
     rows: list[dict[str, Any]] = []
     owner: dict[str, str] = {}  # cell hash -> the store it was read from
-    configs: dict[Any, list[Mapping[str, Any]]] = {}
+    configs: dict[str, Mapping[str, Any]] = {}  # cell hash -> its config, for the cells read
     notes: list[str] = []
     read: set[Path] = set()
     for store in stores:
@@ -95,24 +95,17 @@ def sweep_rows(stores: Sequence[str | Path], field: str = FIELD, planner: str = 
                 if owner.setdefault(h, str(store)) != str(store):
                     twice.add(h)
                     continue
-                config = config_of[h]
-                value = config_value(config, field)
+                configs[h] = config_of[h]
+                value = config_value(configs[h], field)
                 if value is None:
                     raise ValueError(f"{store}: cell {row['objective']}/s{row['seed']} has no field {field!r}")
-                if not any(c is config for c in configs.setdefault(value, [])):
-                    configs[value].append(config)
                 rows.append({**row, "objective": arm_name(row["objective"], value)})
             if twice:
                 notes.append(f"{len(twice)} cells of {store} are also in {owner[next(iter(twice))]}: read once.")
-    for value, group in configs.items():
-        differ = config_differences(group, _VARYING | {tuple(field.split("."))})
-        if differ:
-            notes.append(f"{field} = {value}: the cells differ in more than the swept field: {'; '.join(differ)}.")
-    found = sorted({config_value(c, field) for group in configs.values() for c in group}, key=_sort_key)
-    everything = [c for group in configs.values() for c in group]
-    across = config_differences(everything, _VARYING | {tuple(field.split("."))})
+    found = sorted({config_value(c, field) for c in configs.values()}, key=_sort_key)
+    across = config_differences(list(configs.values()), _VARYING | {tuple(field.split("."))})
     if across:
-        notes.append(f"the values' cells differ in more than {field}: {'; '.join(across)}.")
+        notes.append(f"the cells differ in more than {field}: {'; '.join(across)}.")
     return rows, found, notes
 
 
