@@ -88,6 +88,23 @@ class DiagnoseGridConfig:
             raise ValueError(f"batch_episodes must be >= 1, got {self.batch_episodes}")
 
 
+def extra_speeds_key(key: str) -> tuple[str, str, int | None]:
+    """``"planner/objective"`` or ``"planner/objective@K"`` -> (planner, arm, K or None: the arm's own K)."""
+    arm_key, at, k_text = str(key).partition("@")
+    planner, slash, arm = arm_key.partition("/")
+    if not (slash and planner and arm) or (at and not k_text):
+        raise ValueError(f"extra_speeds keys are 'planner/objective' or 'planner/objective@K', got {key!r}")
+    if not at:
+        return planner, arm, None
+    try:
+        k = int(k_text)
+    except ValueError:
+        k = 0
+    if k < 1 or str(k) != k_text:
+        raise ValueError(f"extra_speeds key {key!r}: K after '@' must be a whole number of samples >= 1")
+    return planner, arm, k
+
+
 @dataclass(frozen=True)
 class FrontierGridConfig:
     """The grid's frontier stage (``[frontier]``): every chosen arm measured at several cruise speeds.
@@ -109,17 +126,16 @@ class FrontierGridConfig:
     # [m/s] where extra_k_learned is measured, each a cruise speed or the limit; empty = every one
     extra_k_speeds: tuple[float, ...] = ()
     extra_k_oracle: tuple[int, ...] = ()  # [samples] besides eval.k_oracle for the oracle, at every cruise speed
-    # [m/s] more cruise speeds for one arm of one planner, at the arm's own K (``[frontier.extra_speeds]``,
-    # ``"idm/nll" = [8.5]``): an arm that drives much faster than another needs points lower down
-    # for the two curves to share a speed range, without measuring every arm there.
+    # [m/s] more cruise speeds for one arm of one planner (``[frontier.extra_speeds]``): ``"idm/nll" =
+    # [8.5]`` at the arm's own K, ``"idm/nll@5" = [8.5, 11]`` at test-time K = 5: an arm that drives much
+    # faster than another needs points lower down for the two curves to share a speed range, without
+    # measuring every arm there.
     extra_speeds: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         tidy = {}
         for key, speeds in self.extra_speeds.items():
-            planner, slash, arm = str(key).partition("/")
-            if not (slash and planner and arm):
-                raise ValueError(f"extra_speeds keys are 'planner/objective', got {key!r}")
+            extra_speeds_key(key)  # raises on a malformed key
             if isinstance(speeds, (int, float)) and not isinstance(speeds, bool):
                 speeds = [speeds]
             if not isinstance(speeds, (list, tuple)) or not all(
@@ -259,7 +275,7 @@ class GridConfig:
                 except UnknownNameError as exc:
                     raise ConfigError(f"field {where!r}: {exc}") from None
         for key in f.extra_speeds:
-            planner, _, arm = key.partition("/")
+            planner, arm, _ = extra_speeds_key(key)
             try:
                 PLANNERS.get(planner)
                 (PREDICTORS if arm in PREDICTORS.names() else OBJECTIVES).get(arm)

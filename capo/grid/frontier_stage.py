@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from capo.grid.cells import CELL_THREADS, Cell
-from capo.grid.config import GridConfig
+from capo.grid.config import GridConfig, extra_speeds_key
 from capo.grid.executors import report_progress, report_stage
 
 __all__ = ["FrontierTask", "FrontierResult", "frontier_settings", "plan_points", "frontier_task",
@@ -80,7 +80,8 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
     every cruise speed and the road's limit (the cell itself), and at each ``extra_k_learned`` at
     ``extra_k_speeds``; baselines (``frontier.baselines`` the grid runs, default all) at their own K
     at every speed, the oracle also at each ``extra_k_oracle``; an arm named in ``extra_speeds``
-    (``"planner/objective"``) also at those speeds, at its own K. Order: the cells' own K before the
+    also at those speeds, at its own K (``"planner/objective"``) or at the K it names
+    (``"planner/objective@K"``). Order: the cells' own K before the
     extra K, then planner, arm (the order of ``frontier.objectives``, then the baselines), seed and
     speed, so that an interrupted run has the headline points first.
     """
@@ -95,12 +96,16 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
         if cell.objective not in arms:
             continue
         own, every = _cell_k(cell), {*f.cruise_speeds, limits[cell.scenario]}
-        ks = [(own, every | set(f.extra_speeds.get(f"{cell.planner}/{cell.objective}", ())))]
+        ks: dict[int, set[float]] = {own: set(every)}
         if cell.kind == "trained":
-            ks += [(k, set(f.extra_k_speeds) or every) for k in f.extra_k_learned if k != own]
+            ks.update((k, set(f.extra_k_speeds) or every) for k in f.extra_k_learned if k != own)
         elif cell.objective == "oracle":
-            ks += [(k, every) for k in f.extra_k_oracle if k != own]
-        for k, speeds in ks:
+            ks.update((k, set(every)) for k in f.extra_k_oracle if k != own)
+        for key, speeds in f.extra_speeds.items():
+            planner, arm, k = extra_speeds_key(key)
+            if (planner, arm) == (cell.planner, cell.objective):
+                ks.setdefault(own if k is None else k, set()).update(speeds)
+        for k, speeds in sorted(ks.items(), key=lambda item: item[0] != own):
             for speed in sorted(speeds):
                 reuses = speed == limits[cell.scenario] and k == own and episodes == cell.eval.episodes
                 point = FrontierTask(cell, float(speed), int(k), episodes, reuses)

@@ -58,8 +58,26 @@ def test_extra_speeds_add_points_for_one_arm_of_one_planner_only():
     assert extra == {("nll", 8.5, 1), ("nll", 10.0, 1)}  # the arm's own K only; no other arm
 
 
+def test_extra_speeds_at_a_named_k_add_points_at_that_k_only():
+    extra_speeds = "frontier.extra_speeds={\"idm/nll@3\" = [8.5], \"idm/oracle@1\" = 9}"
+    cfg = load_grid_config("smoke", [*WITH_ORACLE, extra_speeds])
+    base = load_grid_config("smoke", WITH_ORACLE)
+    points = plan_points(cfg, cell_configs(cfg))
+    extra = {(p.cell.objective, p.cruise_speed, p.k) for p in points} - {
+        (p.cell.objective, p.cruise_speed, p.k) for p in plan_points(base, cell_configs(base))}
+    assert extra == {("nll", 8.5, 3), ("oracle", 9.0, 1)}
+    assert not any(p.reuses_cell for p in points if (p.cell.objective, p.k) == ("nll", 3))
+    own_k_first = [p.k != (p.cell.eval.k_learned if p.cell.kind == "trained" else p.cell.eval.k_for(p.cell.objective))
+                   for p in points]
+    assert own_k_first == sorted(own_k_first)  # an extra K's points after every cell's own K
+
+
 @pytest.mark.parametrize("value, says", [
     ("{\"idm\" = [8.5]}", "'planner/objective'"),
+    ("{\"idm/nll@\" = [8.5]}", "'planner/objective@K'"),
+    ("{\"idm/nll@0\" = [8.5]}", "whole number of samples >= 1"),
+    ("{\"idm/nll@five\" = [8.5]}", "whole number of samples >= 1"),
+    ("{\"idm/nll@5\" = [99.0]}", "above the road's limit"),
     ("{\"idm/nll\" = \"fast\"}", "list of speeds"),
     ("{\"idm/nll\" = [-1.0]}", "positive and finite"),
     ("{\"idm/nll\" = [99.0]}", "above the road's limit"),
