@@ -179,17 +179,18 @@ def _frontier_json(report: Report) -> dict[str, Any] | None:
 
 def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
     """Write table.md, table.tex, table.csv and table.json into ``out_dir``, and with frontier rows
-    frontier.csv (one line per matched comparison) and frontier_curves.csv (one per curve point);
-    returns the paths."""
+    frontier.csv (one line per matched comparison), frontier_curves.csv (one per curve point) and
+    frontier_seed_curves.csv (one per seed's curve point); returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     texts = {"table.md": to_markdown(report), "table.tex": to_latex(report), "table.csv": to_csv(report),
              "table.json": json.dumps(to_json(report), indent=2, allow_nan=False) + "\n"}
     if report.frontier is not None:
-        from capo.report.frontier import curves_csv, frontier_csv
+        from capo.report.frontier import curves_csv, frontier_csv, seed_curves_csv
 
         texts["frontier.csv"] = frontier_csv(report.frontier, report.frontier_fits)
         texts["frontier_curves.csv"] = curves_csv(report.frontier)
+        texts["frontier_seed_curves.csv"] = seed_curves_csv(report.frontier)
     paths = []
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")

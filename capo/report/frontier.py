@@ -401,6 +401,29 @@ def curve_records(analysis: FrontierAnalysis) -> list[dict[str, Any]]:
     return out
 
 
+def seed_curve_records(analysis: FrontierAnalysis) -> list[dict[str, Any]]:
+    """One record per (arm, training seed, cruise speed) measured: that seed's mean speed [m/s] and rates [%].
+
+    The seeds' own curves, which the matched comparisons interpolate (each seed along its own curve)
+    and whose spread decides whether arms share a speed range at all.
+    """
+    out = []
+    for c in analysis.curves:
+        for sc in c.per_seed:
+            for i, cruise in enumerate(sc.cruise_speeds):
+                if not math.isfinite(sc.speed[i]):
+                    continue  # not measured for this seed
+                out.append({"scenario": c.arm.scenario, "planner": c.arm.planner, "objective": c.arm.objective,
+                            "k": c.arm.k, "kind": c.kind, "seed": sc.seed, "cruise_speed": cruise,
+                            "speed": sc.speed[i], **{q: _PCT * getattr(sc, q)[i] for q in RATES}})
+    return out
+
+
+def seed_curves_csv(analysis: FrontierAnalysis) -> str:
+    """One line per seed's curve point (:func:`seed_curve_records`)."""
+    return csv_text(seed_curve_records(analysis))
+
+
 _PLACEHOLDER = Matched(ArmKey("", "", "", 0), ArmKey("", "", "", 0), "speed", 0.0, "collision",
                        *(Estimate(0.0, 0.0, 0.0, 0, 0),) * 3, 0, 0, 0, ())
 _MATCHED_FIELDS = tuple(matched_record("", _PLACEHOLDER))  # the CSV header, also without comparisons
@@ -440,11 +463,12 @@ def frontier_json(analysis: FrontierAnalysis, fits: Fits = None) -> dict[str, An
 
 def write_frontier_tables(analysis: FrontierAnalysis, out_dir: str | os.PathLike[str], fits: Fits = None
                           ) -> list[Path]:
-    """Write frontier.md, frontier.tex, frontier.csv, frontier_curves.csv and frontier.json; returns the paths."""
+    """Write frontier.md, .tex, .csv, .json, frontier_curves.csv and frontier_seed_curves.csv; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     texts = {"frontier.md": frontier_markdown(analysis, fits), "frontier.tex": frontier_latex(analysis, fits),
              "frontier.csv": frontier_csv(analysis, fits), "frontier_curves.csv": curves_csv(analysis),
+             "frontier_seed_curves.csv": seed_curves_csv(analysis),
              "frontier.json": json.dumps(frontier_json(analysis, fits), indent=2, allow_nan=False) + "\n"}
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")

@@ -27,6 +27,7 @@ from capo.report.frontier import (
     frontier_latex,
     frontier_markdown,
     frontier_sections,
+    seed_curves_csv,
     write_frontier_plots,
     write_frontier_tables,
 )
@@ -88,10 +89,22 @@ def test_a_store_without_frontier_rows_still_reports(tmp_path: Path) -> None:
     assert [p.name for p in write_frontier_plots(a, tmp_path)] == ["frontier_idm.png"]  # one-point curves
 
 
+def test_seed_curves_are_each_seeds_own_measured_points(analysis: FrontierAnalysis) -> None:
+    rows = list(csv.DictReader(io.StringIO(seed_curves_csv(analysis))))
+    # nll and cf_max: 3 seeds x 3 cruise speeds; the oracle (K = 1 and 5) and constant velocity: 1 seed x 3
+    assert len(rows) == 2 * 3 * len(CRUISE) + 3 * len(CRUISE)
+    nll = {(int(r["seed"]), float(r["cruise_speed"])): r for r in rows if r["objective"] == "nll"}
+    seed1 = nll[(1, CRUISE[1])]  # nll's seed 1 lies 1 pp above nll_rate: at 12 m/s, 5 %
+    assert float(seed1["speed"]) == pytest.approx(12.0)
+    assert float(seed1["collision"]) == pytest.approx(100.0 * round((nll_rate(12.0) + 0.01) * E) / E)
+    assert float(nll[(2, CRUISE[1])]["collision"]) == pytest.approx(100.0 * round((nll_rate(12.0) - 0.01) * E) / E)
+    assert float(seed1["timeout"]) > 0.0 and seed1["k"] == "1" and seed1["kind"] == "trained"
+
+
 def test_files_and_a_figure_per_planner(analysis: FrontierAnalysis, tmp_path: Path) -> None:
     paths = write_frontier_tables(analysis, tmp_path / "tables")
     assert sorted(p.name for p in paths) == ["frontier.csv", "frontier.json", "frontier.md", "frontier.tex",
-                                             "frontier_curves.csv"]
+                                             "frontier_curves.csv", "frontier_seed_curves.csv"]
     assert all(p.stat().st_size > 0 for p in paths)
     rows = scene() + [dict(r, scenario="other", cell_hash="o-" + r["cell_hash"]) for r in scene()
                       if r["objective"] in ("nll", "cf_max")]
