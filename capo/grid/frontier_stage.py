@@ -91,6 +91,7 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
     episodes = f.episodes or cfg.eval.episodes
     arms = list(f.objectives or cfg.objectives) + list(f.baselines or cfg.baselines)
     limits = {s: road_limit(s) for s in {c.scenario for c in cells}}
+    extra_speeds = [(extra_speeds_key(key), speeds) for key, speeds in f.extra_speeds.items()]
     ranked = []
     for cell in cells:
         if cell.objective not in arms:
@@ -101,11 +102,10 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
             ks.update((k, set(f.extra_k_speeds) or every) for k in f.extra_k_learned if k != own)
         elif cell.objective == "oracle":
             ks.update((k, set(every)) for k in f.extra_k_oracle if k != own)
-        for key, speeds in f.extra_speeds.items():
-            planner, arm, k = extra_speeds_key(key)
+        for (planner, arm, k), speeds in extra_speeds:
             if (planner, arm) == (cell.planner, cell.objective):
                 ks.setdefault(own if k is None else k, set()).update(speeds)
-        for k, speeds in sorted(ks.items(), key=lambda item: item[0] != own):
+        for k, speeds in ks.items():
             for speed in sorted(speeds):
                 reuses = speed == limits[cell.scenario] and k == own and episodes == cell.eval.episodes
                 point = FrontierTask(cell, float(speed), int(k), episodes, reuses)

@@ -186,11 +186,9 @@ def write_tables(report: Report, out_dir: str | os.PathLike[str]) -> list[Path]:
     texts = {"table.md": to_markdown(report), "table.tex": to_latex(report), "table.csv": to_csv(report),
              "table.json": json.dumps(to_json(report), indent=2, allow_nan=False) + "\n"}
     if report.frontier is not None:
-        from capo.report.frontier import curves_csv, frontier_csv, seed_curves_csv
+        from capo.report.frontier import frontier_csv_texts
 
-        texts["frontier.csv"] = frontier_csv(report.frontier, report.frontier_fits)
-        texts["frontier_curves.csv"] = curves_csv(report.frontier)
-        texts["frontier_seed_curves.csv"] = seed_curves_csv(report.frontier)
+        texts.update(frontier_csv_texts(report.frontier, report.frontier_fits))
     paths = []
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")

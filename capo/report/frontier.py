@@ -424,6 +424,12 @@ def seed_curves_csv(analysis: FrontierAnalysis) -> str:
     return csv_text(seed_curve_records(analysis))
 
 
+def frontier_csv_texts(analysis: FrontierAnalysis, fits: Fits = None) -> dict[str, str]:
+    """File name -> text of the frontier's CSV files: comparisons, curves (means over seeds), seed curves."""
+    return {"frontier.csv": frontier_csv(analysis, fits), "frontier_curves.csv": curves_csv(analysis),
+            "frontier_seed_curves.csv": seed_curves_csv(analysis)}
+
+
 _PLACEHOLDER = Matched(ArmKey("", "", "", 0), ArmKey("", "", "", 0), "speed", 0.0, "collision",
                        *(Estimate(0.0, 0.0, 0.0, 0, 0),) * 3, 0, 0, 0, ())
 _MATCHED_FIELDS = tuple(matched_record("", _PLACEHOLDER))  # the CSV header, also without comparisons
@@ -467,8 +473,7 @@ def write_frontier_tables(analysis: FrontierAnalysis, out_dir: str | os.PathLike
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     texts = {"frontier.md": frontier_markdown(analysis, fits), "frontier.tex": frontier_latex(analysis, fits),
-             "frontier.csv": frontier_csv(analysis, fits), "frontier_curves.csv": curves_csv(analysis),
-             "frontier_seed_curves.csv": seed_curves_csv(analysis),
+             **frontier_csv_texts(analysis, fits),
              "frontier.json": json.dumps(frontier_json(analysis, fits), indent=2, allow_nan=False) + "\n"}
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")
