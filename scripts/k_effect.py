@@ -32,8 +32,8 @@ def k_rows(store_dir: str, k_low: int, k_high: int, planners: list[str] | None, 
         rows = store.frontier_episodes()
     data = fs.frontier_data(rows)
     boot = fs.bootstrap_frontier(data, resamples, seed)
-    lines = [f"| planner | arm | seeds' common speeds K = {k_low} / K = {k_high} (m/s) | matched at | K = {k_low} | K = {k_high} | "
-             f"Δ pp [95 % CI] | dropped |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    lines = [f"| planner | arm | seeds' common speeds K = {k_low} / K = {k_high} (m/s) | matched at | "
+             f"K = {k_low} | K = {k_high} | Δ pp [95 % CI] | dropped |", "|---|---|---|---:|---:|---:|---:|---:|"]
     pairs = sorted({(a.scenario, a.planner, a.objective) for a in data.arms})
     for scenario, planner, objective in pairs:
         low, high = fs.ArmKey(scenario, planner, objective, k_low), fs.ArmKey(scenario, planner, objective, k_high)
