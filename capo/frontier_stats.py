@@ -782,10 +782,14 @@ def analyse_frontier(rows: Iterable[Mapping[str, Any]], *, reference: str = REFE
         ref_rate, ref_speed = mean_curve(boot, ref, quantity)
         for t, at in plans:
             all_targets.append(t)
+            rates_done: set[float] = set()  # two target speeds on a flat stretch give one rate: one row, not two
             for speed in t.speeds if at else ():
                 headline += [matched_at_speed(boot, a, ref, speed, quantity, level) for a in at]
                 rate = float(first_crossing(ref_speed[0], ref_rate[0], speed)[0])  # the reference's mean-curve rate
+                if math.isfinite(rate) and rate in rates_done:
+                    continue
                 if math.isfinite(rate):
+                    rates_done.add(rate)
                     matched_rate += [matched_at_rate(boot, a, ref, rate, quantity, level) for a in at]
                 else:  # said, so that a missing speed-at-matched-rate row is not silent
                     notes.append(f"{planner} K = {k}: {reference}'s mean curve has no {quantity} rate at "

@@ -324,6 +324,17 @@ def test_analysis_headline_matched_rate_and_foresight() -> None:
     assert "value of foresight: constant_velocity − oracle" in text
 
 
+def test_a_flat_reference_gives_one_matched_rate_row_per_rate() -> None:
+    # nll on a floor (2 % at every speed): both target speeds give the same rate, so one speed-at-matched-rate
+    # row per arm, not two identical ones; the matched-speed rows stay one per target speed.
+    rows = (arm_rows("nll", (10.0, 12.0, 14.0), lambda v: 0.02, seeds=(0, 1))
+            + arm_rows("cf_max", (9.0, 12.0, 15.0), cf_rate, seeds=(0, 1)))
+    a = analyse_frontier(rows, targets={"idm": [11.0, 13.0]}, resamples=50)
+    assert [m.target for m in a.headline] == [11.0, 13.0]
+    assert [m.target for m in a.matched_rate] == [pytest.approx(0.02)]
+    assert a.matched_rate[0].arm_value.value == pytest.approx(11.0)  # cf_max's curve reaches 2 % at 11 m/s
+
+
 def test_given_targets_are_used_as_given() -> None:
     a = analyse_frontier(scene(), targets={"idm": [11.0, 20.0]}, resamples=50)
     assert [m.target for m in a.headline] == [11.0, 20.0]
