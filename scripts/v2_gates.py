@@ -11,7 +11,11 @@ point each), pools the evaluation seeds per (planner, predictor, K, cruise speed
 - gate 2, the value of foresight: at matched mean speeds 10, 11, ..., 16 m/s (each curve
   interpolated linearly between its measured points, never extrapolated), constant velocity's
   collision rate against the oracle's at K = 5 (>= 3x and >= 3 pp) and at K = 1 (>= 2x).
-  A speed outside either curve's measured range is reported as such, not as a pass.
+  A speed outside either curve's measured range is reported as such, not as a pass;
+- gate 3, learned and competent (the points of ``learned.sh``, predictors ``nll_t<training seed>``): at
+  the same matched speeds, the mean over training seeds of the `nll` R2P2's collision rate (each
+  seed's curve interpolated alone) lies below constant velocity's by at least a third of the value
+  of foresight there (constant velocity − the oracle at K = 1, the learned models' test-time K).
 
 ``--plot PATH`` also draws the frontier figure: per planner, collision rate (Wilson 95 % bars)
 against mean speed for each reference, the seeds pooled.
@@ -26,7 +30,8 @@ import re
 from collections import defaultdict
 from pathlib import Path
 
-NAME = re.compile(r"^(?P<planner>[a-z_]+)-(?P<predictor>[a-z_]+)-k(?P<k>\d+)-s(?P<seed>\d+)-c(?P<cruise>[\d.]+)\.json$")
+NAME = re.compile(r"^(?P<planner>[a-z_]+)-(?P<predictor>[a-z_]+(?:_t\d+)?)"
+                  r"-k(?P<k>\d+)-s(?P<seed>\d+)-c(?P<cruise>[\d.]+)\.json$")
 TARGETS = [10.0, 11.0, 12.0, 13.0, 14.0, 15.0, 16.0]  # [m/s] matched mean speeds of gate 2
 LIMIT = 20.1168  # [m/s] the road's limit, the default cruise speed
 
@@ -150,6 +155,30 @@ def main() -> None:
                 parts.append(f"{t:.0f}: {100 * a:.1f} vs {100 * b:.1f} % {'ok' if passed else 'MISS'}")
             print(f"{planner}: gate 2, CV vs oracle K={k} (>= {ratio:g}x{'' if gap is None else ' and >= 3 pp'}): "
                   + "; ".join(parts))
+        learned_gate(planner, data, cv)
+
+
+def learned_gate(planner: str, data: dict[tuple[str, str, int], dict[float, dict[str, float]]],
+                 cv: list[tuple[float, float]]) -> None:
+    """Print gate 3 for one planner: nll (mean over training seeds) vs CV − (CV − oracle K=1) / 3."""
+    seeds = sorted(p for (name, p, k) in data if name == planner and k == 1 and p.startswith("nll_t"))
+    o1 = curve(data.get((planner, "oracle", 1), {}))
+    if not seeds or not cv or not o1:
+        return
+    curves = [curve(data[(planner, s, 1)]) for s in seeds]
+    parts = []
+    for t in TARGETS:
+        a, b = at_speed(cv, t), at_speed(o1, t)
+        rates = [at_speed(c, t) for c in curves]
+        if math.isnan(a) or math.isnan(b) or any(math.isnan(r) for r in rates):
+            parts.append(f"{t:.0f}: outside")
+            continue
+        learned = sum(rates) / len(rates)
+        need = a - (a - b) / 3  # at most this: below CV by a third of the value of foresight
+        parts.append(f"{t:.0f}: nll {100 * learned:.1f} vs CV {100 * a:.1f} / oracle {100 * b:.1f} % "
+                     f"(need <= {100 * need:.1f}) {'ok' if learned <= need else 'MISS'}")
+    print(f"{planner}: gate 3, nll R2P2 ({len(seeds)} training seeds: {', '.join(seeds)}) below CV by a third of "
+          f"the value of foresight: " + "; ".join(parts))
 
 
 if __name__ == "__main__":

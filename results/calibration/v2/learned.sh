@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Jaywalk version 2's learned gate (issue 22; results/calibration.md, "Version 2"): each committed
+# `nll` R2P2 checkpoint of results/v2 (the paper budget, one per training seed) on the same points
+# as the references' gates (run.sh): test split, evaluation seeds 0 and 1, EPISODES (default 500)
+# paired episodes per point, cruise 10 / 13 / 16 m/s and the road's limit, K = 1 (the cells' test-time
+# K). One `capo frontier` call per point, written to <planner>-nll_t<training seed>-k1-s<seed>-c<cruise>.json
+# beside the references'; a point already written is skipped, so rerunning resumes. PLANNERS (default
+# idm) names the planners whose results/v2 cells are done.
+# Summary (gate 3 among them): python scripts/v2_gates.py results/calibration/v2
+set -euo pipefail
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+cd "$(dirname "$0")/../../.."
+OUT=${OUT:-results/calibration/v2}
+EPISODES=${EPISODES:-500}
+PLANNERS=${PLANNERS:-idm}
+for planner in $PLANNERS; do
+  for train in 0 1 2; do
+    checkpoint=$(ls results/v2/checkpoints/"$planner"-nll-s"$train"-*.safetensors 2>/dev/null | head -1)
+    if [ -z "$checkpoint" ]; then
+      echo "no results/v2 nll checkpoint for $planner seed $train: run results/v2/run.sh first" >&2
+      exit 1
+    fi
+    for seed in 0 1; do
+      for cruise in 10 13 16 20.1168; do
+        file="$OUT/$planner-nll_t$train-k1-s$seed-c$cruise.json"
+        [ -s "$file" ] && continue
+        python -m capo.cli frontier --scenario jaywalk@2 --planner "$planner" --predictor "$checkpoint" --k 1 \
+          --cruise "$cruise" --episodes "$EPISODES" --seed "$seed" --json > "$file.partial"
+        mv "$file.partial" "$file"
+        echo "$(date -u +%FT%TZ) $file" >> "$OUT/progress.log"
+      done
+    done
+  done
+done
