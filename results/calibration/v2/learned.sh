@@ -13,6 +13,7 @@ cd "$(dirname "$0")/../../.."
 OUT=${OUT:-results/calibration/v2}
 EPISODES=${EPISODES:-500}
 PLANNERS=${PLANNERS:-idm}
+. results/calibration/v2/point.sh
 for planner in $PLANNERS; do
   for train in 0 1 2; do
     checkpoint=$(ls results/v2/checkpoints/"$planner"-nll-s"$train"-*.safetensors 2>/dev/null | head -1)
@@ -22,12 +23,7 @@ for planner in $PLANNERS; do
     fi
     for seed in 0 1; do
       for cruise in 10 13 16 20.1168; do
-        file="$OUT/$planner-nll_t$train-k1-s$seed-c$cruise.json"
-        [ -s "$file" ] && continue
-        python -m capo.cli frontier --scenario jaywalk@2 --planner "$planner" --predictor "$checkpoint" --k 1 \
-          --cruise "$cruise" --episodes "$EPISODES" --seed "$seed" --json > "$file.partial"
-        mv "$file.partial" "$file"
-        echo "$(date -u +%FT%TZ) $file" >> "$OUT/progress.log"
+        gate_point "$OUT/$planner-nll_t$train-k1-s$seed-c$cruise.json" "$planner" "$checkpoint" 1 "$cruise" "$seed"
       done
     done
   done

@@ -14,17 +14,13 @@ cd "$(dirname "$0")/../../.."
 OUT=${OUT:-results/calibration/v2}
 EPISODES=${EPISODES:-500}
 mkdir -p "$OUT"
+. results/calibration/v2/point.sh
 for seed in 0 1; do
   for ref in "constant_velocity 1" "oracle 1" "oracle 5"; do
     read -r predictor k <<< "$ref"
     for planner in idm stopper mpc; do
       for cruise in 10 13 16 20.1168; do
-        file="$OUT/$planner-$predictor-k$k-s$seed-c$cruise.json"
-        [ -s "$file" ] && continue
-        python -m capo.cli frontier --scenario jaywalk@2 --planner "$planner" --predictor "$predictor" --k "$k" \
-          --cruise "$cruise" --episodes "$EPISODES" --seed "$seed" --json > "$file.partial"
-        mv "$file.partial" "$file"
-        echo "$(date -u +%FT%TZ) $file" >> "$OUT/progress.log"
+        gate_point "$OUT/$planner-$predictor-k$k-s$seed-c$cruise.json" "$planner" "$predictor" "$k" "$cruise" "$seed"
       done
     done
   done
