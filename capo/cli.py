@@ -38,7 +38,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
     cfg = scenario_config(args.scenario, args.split)
-    planner = make_planner(args.planner)
+    planner = make_planner(args.planner, **_planner_options(args))
     predictor = build_predictor(args.predictor, cfg, seed=args.seed, allow_other_scenario=args.allow_other_scenario)
     k = args.k if args.k is not None else default_k(args.predictor)
     seeds = episode_seeds(args.seed, args.episodes)
@@ -60,18 +60,21 @@ def cmd_frontier(args: argparse.Namespace) -> int:
     from capo.scenarios import scenario_config
 
     _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
+    planner = {"name": args.planner, "config": _planner_options(args)}
     speeds = [None] if args.cruise is None else parse_cruise_speeds(args.cruise)
     cfg = scenario_config(args.scenario, args.split)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed)
     k = args.k if args.k is not None else default_k(args.predictor)
     with bar(f"frontier {args.planner}/{Path(args.predictor).name}", args.episodes * len(speeds),
              quiet=args.json) as progress:
-        points = measure_frontier(cfg, args.planner, predictor, k, speeds, args.episodes, args.seed,
+        points = measure_frontier(cfg, planner, predictor, k, speeds, args.episodes, args.seed,
                                   on_episode_done=progress.advancer("main"), predict_every=args.predict_every)
     if args.json:
         print(json.dumps([p.to_json() for p in points], indent=2))
     else:
-        print(f"planner={args.planner} predictor={args.predictor} k={k} episodes={args.episodes} seed={args.seed}")
+        options = "".join(f" {key}={value}" for key, value in planner["config"].items())
+        print(f"planner={args.planner}{options} predictor={args.predictor} k={k} episodes={args.episodes} "
+              f"seed={args.seed}")
         print(format_frontier(points))
     return 0
 
@@ -413,6 +416,25 @@ def _add_common(p: argparse.ArgumentParser, split: bool = True) -> None:
     p.add_argument("--scenario", default="jaywalk", help="registered scenario (see `capo scenarios`)")
 
 
+def _add_planner_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--planner-option", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a field of the planner's config, VALUE a TOML literal (repeatable), e.g. "
+                        "moving_obstacles=true for idm: as a grid's [planner_options.<planner>]")
+
+
+def _planner_options(args: argparse.Namespace) -> dict[str, Any]:
+    """``--planner-option`` pairs as the planner's options, checked by building it once (a bad field says which)."""
+    from capo.grid.config import ConfigError, parse_override
+    from capo.registry import make_planner
+
+    options = dict(parse_override(text) for text in args.planner_option)
+    try:
+        make_planner(args.planner, **options)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"--planner-option for {args.planner!r}: {exc}") from None
+    return options
+
+
 def _add_threads(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="torch threads (default 1, as each grid worker: the closed loop is many small tensor ops, "
@@ -484,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--allow-other-scenario", action="store_true",
                    help="run a checkpoint trained on another scenario against this one")
+    _add_planner_options(p)
     _add_common(p)
     _add_threads(p)
     p.set_defaults(func=cmd_eval)
@@ -499,6 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predict-every", type=int, default=1, metavar="STEPS",
                    help="prediction refresh period of every point (as capo eval's; default 1: every step)")
     p.add_argument("--json", action="store_true", help="print the points as a JSON list")
+    _add_planner_options(p)
     _add_common(p)
     _add_threads(p)
     p.set_defaults(func=cmd_frontier)

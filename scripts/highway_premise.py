@@ -2,7 +2,8 @@
 lane ahead of it within the prediction horizon (idm driving on constant-velocity predictions, 100 episodes
 of evaluation seed 0).
 
-    python scripts/highway_premise.py train     # or test
+    python scripts/highway_premise.py train     # or test; a third word picks the version (default: 2)
+    python scripts/highway_premise.py test 1
 
 A vehicle-step counts when the vehicle is observed, not in the ego's band (|y - lane centre| below the
 two half widths) now, and its realised future enters the band ahead of the ego's front bumper.
@@ -21,9 +22,9 @@ from planners.base import PlannerInput
 from scenarios.highway import highway_config
 
 
-def entering_share(split: str, episodes: int = 100, max_steps: int = 400) -> tuple[int, float]:
+def entering_share(split: str, version: int = 2, episodes: int = 100, max_steps: int = 400) -> tuple[int, float]:
     """(observed vehicle-steps, % of them entering the ego's lane ahead within the horizon)."""
-    cfg = highway_config(split)
+    cfg = highway_config(split, version=version)
     road = road_spec(cfg)
     sim = cfg.simulation(episode_seeds(0, episodes))
     planner, predictor = make_planner("idm"), ConstantVelocityPredictor(cfg)
@@ -51,5 +52,7 @@ def entering_share(split: str, episodes: int = 100, max_steps: int = 400) -> tup
 
 if __name__ == "__main__":
     split = sys.argv[1] if len(sys.argv) > 1 else "test"
-    seen, share = entering_share(split)
-    print(f"{split}: {seen} observed vehicle-steps, {share:.2f} % enter the ego's lane ahead within the horizon")
+    version = int(sys.argv[2]) if len(sys.argv) > 2 else 2
+    seen, share = entering_share(split, version)
+    print(f"highway@{version} {split}: {seen} observed vehicle-steps, {share:.2f} % enter the ego's lane ahead "
+          "within the horizon")

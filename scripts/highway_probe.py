@@ -5,7 +5,9 @@ oracle at a few cruise speeds, per planner, for one traffic variant.
         --aggressive rate=0.3,max_braking_imposed=12 --traits aggressive_share=0.3
 
 ``--aggressive`` / ``--traits`` override fields of ``AggressiveMerge`` / ``TraitRanges`` of the test
-configuration (a trait range as lo:hi). Prints one line per (planner, predictor, K, cruise speed).
+configuration (a trait range as lo:hi) of scenario version ``--version`` (default 1, the base every
+command in results/highway/calibration.md was screened on; 2 is world F of that file as a named world).
+Prints one line per (planner, predictor, K, cruise speed).
 """
 
 from __future__ import annotations
@@ -36,13 +38,14 @@ def main() -> None:
     ap.add_argument("--cruise", default="30")
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--version", type=int, default=1, help="highway scenario version the overrides apply to")
     ap.add_argument("--aggressive", default="")
     ap.add_argument("--traits", default="")
     ap.add_argument("--traffic", default="", help="TrafficConfig fields, e.g. n_vehicles=20")
     ap.add_argument("--refs", default="cv:1,oracle:1,oracle:5")
     ap.add_argument("--options", default="", help="planner options, e.g. moving_obstacles=1 (idm)")
     args = ap.parse_args()
-    cfg = highway_config("test")
+    cfg = highway_config("test", version=args.version)
     traffic = replace(cfg.traffic, aggressive=replace(cfg.traffic.aggressive, **parse(args.aggressive)),
                       traits=replace(cfg.traffic.traits, **parse(args.traits)), **parse(args.traffic))
     cfg = replace(cfg, traffic=traffic)

@@ -1,6 +1,10 @@
 """The gates of jaywalk version 2 (issue 22) from the frontier points of results/calibration/v2/run.sh.
 
     python scripts/v2_gates.py [results/calibration/v2] [--plot results/calibration/v2/frontier.png]
+    python scripts/v2_gates.py results/highway/gates --limit 30 --targets 14,15,16,17   # highway@2's
+
+``--limit`` is the road's limit (the default cruise speed, gate 1's point; jaywalk's by default) and
+``--targets`` the matched mean speeds of gates 2 and 3 (jaywalk's 10-16 m/s by default).
 
 Reads every ``<planner>-<predictor>-k<K>-s<seed>-c<cruise>.json`` (one ``capo frontier --json``
 point each), pools the evaluation seeds per (planner, predictor, K, cruise speed) and prints:
@@ -116,7 +120,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", nargs="?", default="results/calibration/v2")
     ap.add_argument("--plot", type=Path, default=None, help="also write the frontier figure here (PNG)")
+    ap.add_argument("--limit", type=float, default=LIMIT, help="the road's limit [m/s]: gate 1's cruise speed")
+    ap.add_argument("--targets", default=",".join(f"{t:g}" for t in TARGETS),
+                    help="matched mean speeds of gates 2 and 3 [m/s], comma-separated")
     args = ap.parse_args()
+    limit, targets = args.limit, [float(t) for t in args.targets.split(",")]
     data = load(Path(args.root))
     if args.plot is not None:
         plot(data, args.plot)
@@ -134,7 +142,7 @@ def main() -> None:
                   f"{100 * p['timeouts'] / n:.1f} % |")
     print()
     for planner in planners:
-        o1 = data.get((planner, "oracle", 1), {}).get(LIMIT)
+        o1 = data.get((planner, "oracle", 1), {}).get(limit)
         if o1:
             n = o1["episodes"]
             ok = o1["successes"] / n >= 0.95 and o1["collisions"] / n <= 0.015
@@ -146,7 +154,7 @@ def main() -> None:
             if not cv or not oc:
                 continue
             parts = []
-            for t in TARGETS:
+            for t in targets:
                 a, b = at_speed(cv, t), at_speed(oc, t)
                 if math.isnan(a) or math.isnan(b):
                     parts.append(f"{t:.0f}: outside")
@@ -155,11 +163,11 @@ def main() -> None:
                 parts.append(f"{t:.0f}: {100 * a:.1f} vs {100 * b:.1f} % {'ok' if passed else 'MISS'}")
             print(f"{planner}: gate 2, CV vs oracle K={k} (>= {ratio:g}x{'' if gap is None else ' and >= 3 pp'}): "
                   + "; ".join(parts))
-        learned_gate(planner, data, cv)
+        learned_gate(planner, data, cv, targets)
 
 
 def learned_gate(planner: str, data: dict[tuple[str, str, int], dict[float, dict[str, float]]],
-                 cv: list[tuple[float, float]]) -> None:
+                 cv: list[tuple[float, float]], targets: list[float]) -> None:
     """Print gate 3 for one planner: nll (mean over training seeds) vs CV − (CV − oracle K=1) / 3."""
     seeds = sorted(p for (name, p, k) in data if name == planner and k == 1 and p.startswith("nll_t"))
     o1 = curve(data.get((planner, "oracle", 1), {}))
@@ -167,7 +175,7 @@ def learned_gate(planner: str, data: dict[tuple[str, str, int], dict[float, dict
         return
     curves = [curve(data[(planner, s, 1)]) for s in seeds]
     parts = []
-    for t in TARGETS:
+    for t in targets:
         a, b = at_speed(cv, t), at_speed(o1, t)
         rates = [at_speed(c, t) for c in curves]
         if math.isnan(a) or math.isnan(b) or any(math.isnan(r) for r in rates):

@@ -91,3 +91,24 @@ def test_cli_runs_on_the_threads_asked_for_and_leaves_torch_as_it_was(monkeypatc
     assert seen == [1, 2] and torch.get_num_threads() == before
     with pytest.raises(SystemExit, match="threads"):
         main([*args, "--threads", "0"])
+
+
+def test_planner_options_reach_the_planner_and_a_bad_one_is_a_clear_error(monkeypatch, capsys):
+    seen = []
+    real = measure_frontier_module.measure_frontier
+
+    def spy(cfg, planner, *args, **kwargs):
+        seen.append(planner)
+        return real(cfg, planner, *args, **kwargs)
+
+    monkeypatch.setattr(measure_frontier_module, "measure_frontier", spy)
+    args = ["--planner", "idm", "--predictor", "constant_velocity", "--episodes", "1"]
+    assert main(["frontier", *args, "--planner-option", "moving_obstacles=true"]) == 0
+    assert seen == [{"name": "idm", "config": {"moving_obstacles": True}}]
+    assert capsys.readouterr().out.startswith("planner=idm moving_obstacles=True predictor=constant_velocity")
+    for command in ("frontier", "eval"):
+        assert main([command, *args, "--planner-option", "bogus=1"]) == 2
+        err = capsys.readouterr().err
+        assert "--planner-option for 'idm'" in err and "bogus" in err
+    assert main(["eval", *args, "--planner-option", "moving_obstacles=true", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..base import Renderer, Scenario
-from .sim import HighwayConfig, highway_config
+from .sim import DEFAULT_VERSION, VERSIONS, HighwayConfig, highway_config
 
 ENV_ID = "capo/Highway-v0"
 
@@ -15,9 +15,11 @@ class HighwayScenario(Scenario):
 
     name = "highway"
     env_id = ENV_ID
+    versions = tuple(VERSIONS)
+    default_version = DEFAULT_VERSION
 
-    def config(self, split: str = "train", **overrides: Any) -> HighwayConfig:
-        return highway_config(split, **overrides)
+    def config(self, split: str = "train", version: int | None = None, **overrides: Any) -> HighwayConfig:
+        return highway_config(split, version=DEFAULT_VERSION if version is None else version, **overrides)
 
     def renderer(self, config: HighwayConfig) -> Renderer:
         from .render import HighwayRenderer  # highway-env and pygame load only when drawing

@@ -143,10 +143,45 @@ def to_road(xy: Tensor) -> Tensor:
     return xy * torch.tensor([1.0, -1.0], dtype=xy.dtype)
 
 
-def highway_config(split: str = "train", **overrides: object) -> HighwayConfig:
-    """The train or test configuration; the test one has more aggressive vehicles."""
+# Version 2's traffic (results/highway/calibration.md, "Slow mergers into a fast lane", world F): the
+# ego's lane is the fast one (targets +4 m/s), the others 6-10 m/s slower; half the vehicles at test
+# time (a quarter at training time) are aggressive and, three times a second, check for a gap of 8 m
+# just ahead of the ego, announce the merge for 2.5 s by edging 1 m towards it, then commit into
+# any 0.5 m gap that is left. Every other lane change is MOBIL's.
+V2_TRAITS = replace(TRAIN_TRAITS, target_speed=(18.0, 28.0), aggressive_share=0.25,
+                    lane_speed_offset=(-6.0, 4.0, -6.0, -10.0))
+V2_MERGES = AggressiveMerge(rate=3.0, min_acc_gain=-1e9, min_front_gap=8.0, commit_gap=0.5,
+                            ahead_of_controlled_only=True, announce_share=1.0, announce_time=2.5,
+                            announce_offset=1.0)
+
+
+def v2_traffic() -> TrafficConfig:
+    return TrafficConfig(n_vehicles=40, traits=V2_TRAITS, aggressive=V2_MERGES)
+
+
+@dataclass(frozen=True)
+class HighwayV2Config(HighwayConfig):
+    """Version 2: slow mergers into a fast lane. The ego's lane carries the fast traffic and the
+    lanes beside it traffic 10 m/s slower; aggressive vehicles there announce a cut-in just ahead
+    of the ego (2.5 s edging 1 m towards its lane) and then commit into whatever gap is left, so a
+    cut-in is dangerous at any ego speed above ~15 m/s and foreseeable from the observed past
+    (the offset) and from the hidden intent (the oracle's). Everything else is version 1's."""
+
+    scenario_version: ClassVar[int] = 2
+    traffic: TrafficConfig = field(default_factory=v2_traffic)
+
+
+VERSIONS: dict[int, type[HighwayConfig]] = {1: HighwayConfig, 2: HighwayV2Config}
+DEFAULT_VERSION = 2  # what a bare "highway" gives; "highway@1" is the first, benign world
+
+
+def highway_config(split: str = "train", version: int = DEFAULT_VERSION, **overrides: object) -> HighwayConfig:
+    """The train or test configuration of scenario ``version``; the test one has more aggressive vehicles."""
     check_split(split)
-    cfg = replace(HighwayConfig(), **overrides) if overrides else HighwayConfig()
+    if version not in VERSIONS:
+        raise ValueError(f"highway has versions {', '.join(map(str, VERSIONS))}, got {version!r}")
+    base = VERSIONS[version]()
+    cfg = replace(base, **overrides) if overrides else base
     if split == "test":
         traits = cfg.traffic.traits
         share = min(1.0, traits.aggressive_share * cfg.test_aggressive_multiplier)
@@ -291,4 +326,5 @@ class HighwaySim:
         return torch.stack(self.positions[start:start + self.cfg.future_steps], dim=2)
 
 
-__all__ = ["HighwayConfig", "HighwaySim", "highway_config", "to_road", "TRAIN_TRAITS", "PARKED_X"]
+__all__ = ["HighwayConfig", "HighwayV2Config", "HighwaySim", "highway_config", "to_road", "TRAIN_TRAITS", "V2_TRAITS",
+           "V2_MERGES", "VERSIONS", "DEFAULT_VERSION", "PARKED_X"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import gymnasium
 import numpy as np
@@ -16,8 +16,8 @@ from capo.predictors.oracle import OraclePredictor
 from capo.registry import PLANNERS, make_planner
 from capo.scenarios import get_scenario, scenario_config
 from scenarios.base import COLLISION, RUNNING, ScenarioConfig, Simulation
-from scenarios.highway import HighwaySim, highway_config
-from scenarios.highway.traffic import AggressiveMerge
+from scenarios.highway import HighwayConfig, HighwaySim, HighwayV2Config, highway_config
+from scenarios.highway.traffic import AggressiveMerge, TraitRanges
 
 
 def calm(split: str = "train"):
@@ -36,6 +36,27 @@ def test_registered_with_both_splits_and_more_aggressive_test_traffic():
     assert road.lane_center == -train.ego_lane * train.road_geometry.lane_width
     with pytest.raises(ValueError, match="ego_lane"):
         highway_config(ego_lane=7)
+
+
+def test_version_2_is_the_default_and_pins_the_slow_mergers_world():
+    """highway@2 is results/highway/calibration.md's world F, its training traffic half as aggressive."""
+    from capo.scenarios import canonical_scenario, stored_scenario_name
+
+    assert canonical_scenario("highway") == "highway@2" and stored_scenario_name("highway@1") == "highway"
+    train, test = highway_config("train"), highway_config("test")
+    assert type(train) is HighwayV2Config and HighwayV2Config.scenario_version == 2
+    assert type(highway_config("test", version=1)) is HighwayConfig and HighwayConfig.scenario_version == 1
+    assert test.traffic == replace(train.traffic, traits=replace(train.traffic.traits, aggressive_share=0.5))
+    assert train.traffic.n_vehicles == 40 and train.traffic.traits == TraitRanges(
+        target_speed=(18.0, 28.0), politeness=(0.0, 0.5), min_acc_gain=(0.1, 0.3), max_braking_imposed=(1.5, 3.0),
+        delta=(4.0, 4.0), aggressive_share=0.25, lane_speed_offset=(-6.0, 4.0, -6.0, -10.0))
+    assert train.traffic.aggressive == AggressiveMerge(
+        rate=3.0, min_acc_gain=-1e9, min_front_gap=8.0, commit_gap=0.5, ahead_of_controlled_only=True,
+        announce_share=1.0, announce_time=2.5, announce_offset=1.0)
+    v1 = highway_config("test", version=1)  # everything but the traffic is version 1's
+    assert HighwayConfig(**{f.name: getattr(test, f.name) for f in fields(test)}) == replace(v1, traffic=test.traffic)
+    with pytest.raises(ValueError, match="versions 1, 2"):
+        highway_config("test", version=3)
 
 
 def test_simulation_protocol_shapes_and_the_ego_keeps_its_lane():
@@ -79,7 +100,7 @@ def test_realised_futures_are_the_later_observations():
 
 
 def test_flooring_it_into_traffic_ends_in_collisions():
-    cfg = highway_config("test")
+    cfg = highway_config("test", version=1)
     sim = cfg.simulation(list(range(20)))
     for _ in range(cfg.max_steps):
         if not bool(sim.active.any()):
