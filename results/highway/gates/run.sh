@@ -6,7 +6,8 @@
 # road's limit, the default cruise speed), the oracle at K = 1 at 14 / 18 / 22 / 30 and at K = 5 (its
 # default K) at 18 / 30. One `capo frontier` call per point, written to
 # <planner>-<predictor>-k<K>-s<seed>-c<cruise>.json; a point already written is skipped, so rerunning
-# resumes. Cheap points first, seed 0 before seed 1.
+# resumes. Cheap points first, seed 0 before seed 1; SEEDS="1" runs one seed (two such calls run the
+# seeds side by side).
 # Summary: python scripts/v2_gates.py results/highway/gates --limit 30 --targets 14,15,16,17
 set -euo pipefail
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -17,7 +18,7 @@ SCENARIO=highway@2
 OPTIONS_idm="moving_obstacles=true"
 mkdir -p "$OUT"
 . results/calibration/v2/point.sh
-for seed in 0 1; do
+for seed in ${SEEDS:-0 1}; do
   for ref in "constant_velocity 1 14 16 18 20 24 30" "oracle 1 14 18 22 30" "oracle 5 18 30"; do
     read -r predictor k cruises <<< "$ref"
     for planner in idm stopper mpc; do
