@@ -157,10 +157,10 @@ def main() -> None:
             for t in targets:
                 a, b = at_speed(cv, t), at_speed(oc, t)
                 if math.isnan(a) or math.isnan(b):
-                    parts.append(f"{t:.0f}: outside")
+                    parts.append(f"{t:g}: outside")
                     continue
                 passed = a >= ratio * b and (gap is None or a - b >= gap)
-                parts.append(f"{t:.0f}: {100 * a:.1f} vs {100 * b:.1f} % {'ok' if passed else 'MISS'}")
+                parts.append(f"{t:g}: {100 * a:.1f} vs {100 * b:.1f} % {'ok' if passed else 'MISS'}")
             print(f"{planner}: gate 2, CV vs oracle K={k} (>= {ratio:g}x{'' if gap is None else ' and >= 3 pp'}): "
                   + "; ".join(parts))
         learned_gate(planner, data, cv, targets)
@@ -179,11 +179,11 @@ def learned_gate(planner: str, data: dict[tuple[str, str, int], dict[float, dict
         a, b = at_speed(cv, t), at_speed(o1, t)
         rates = [at_speed(c, t) for c in curves]
         if math.isnan(a) or math.isnan(b) or any(math.isnan(r) for r in rates):
-            parts.append(f"{t:.0f}: outside")
+            parts.append(f"{t:g}: outside")
             continue
         learned = sum(rates) / len(rates)
         need = a - (a - b) / 3  # at most this: below CV by a third of the value of foresight
-        parts.append(f"{t:.0f}: nll {100 * learned:.1f} vs CV {100 * a:.1f} / oracle {100 * b:.1f} % "
+        parts.append(f"{t:g}: nll {100 * learned:.1f} vs CV {100 * a:.1f} / oracle {100 * b:.1f} % "
                      f"(need <= {100 * need:.1f}) {'ok' if learned <= need else 'MISS'}")
     print(f"{planner}: gate 3, nll R2P2 ({len(seeds)} training seeds: {', '.join(seeds)}) below CV by a third of "
           f"the value of foresight: " + "; ".join(parts))
