@@ -33,12 +33,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from capo.metrics import summarize
     from capo.predictors.build import build_predictor, default_k
     from capo.progress import bar
-    from capo.registry import make_planner
     from capo.scenarios import scenario_config
 
     _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
     cfg = scenario_config(args.scenario, args.split)
-    planner = make_planner(args.planner, **_planner_options(args))
+    planner, _ = _planner(args)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed, allow_other_scenario=args.allow_other_scenario)
     k = args.k if args.k is not None else default_k(args.predictor)
     seeds = episode_seeds(args.seed, args.episodes)
@@ -60,7 +59,7 @@ def cmd_frontier(args: argparse.Namespace) -> int:
     from capo.scenarios import scenario_config
 
     _require_positive(episodes=args.episodes, k=args.k, predict_every=args.predict_every)
-    planner = {"name": args.planner, "config": _planner_options(args)}
+    planner = {"name": args.planner, "config": _planner(args)[1]}  # built once here: a bad option fails fast
     speeds = [None] if args.cruise is None else parse_cruise_speeds(args.cruise)
     cfg = scenario_config(args.scenario, args.split)
     predictor = build_predictor(args.predictor, cfg, seed=args.seed)
@@ -422,17 +421,13 @@ def _add_planner_options(p: argparse.ArgumentParser) -> None:
                         "moving_obstacles=true for idm: as a grid's [planner_options.<planner>]")
 
 
-def _planner_options(args: argparse.Namespace) -> dict[str, Any]:
-    """``--planner-option`` pairs as the planner's options, checked by building it once (a bad field says which)."""
-    from capo.grid.config import ConfigError, parse_override
-    from capo.registry import make_planner
+def _planner(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The planner of ``--planner`` built with its ``--planner-option`` pairs, and those options
+    (a field it does not take is a one-line error naming the planner)."""
+    from capo.grid.config import checked_planner, parse_override
 
     options = dict(parse_override(text) for text in args.planner_option)
-    try:
-        make_planner(args.planner, **options)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"--planner-option for {args.planner!r}: {exc}") from None
-    return options
+    return checked_planner(args.planner, options, f"--planner-option for {args.planner!r}"), options
 
 
 def _add_threads(p: argparse.ArgumentParser) -> None:

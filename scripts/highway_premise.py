@@ -19,10 +19,11 @@ from capo.evaluate import episode_seeds, observation_batch, road_spec
 from capo.predictors.constant_velocity import ConstantVelocityPredictor
 from capo.registry import make_planner
 from planners.base import PlannerInput
-from scenarios.highway import highway_config
+from scenarios.highway import DEFAULT_VERSION, highway_config
 
 
-def entering_share(split: str, version: int = 2, episodes: int = 100, max_steps: int = 400) -> tuple[int, float]:
+def entering_share(split: str, version: int = DEFAULT_VERSION, episodes: int = 100,
+                   max_steps: int = 400) -> tuple[int, float]:
     """(observed vehicle-steps, % of them entering the ego's lane ahead within the horizon)."""
     cfg = highway_config(split, version=version)
     road = road_spec(cfg)
@@ -52,7 +53,7 @@ def entering_share(split: str, version: int = 2, episodes: int = 100, max_steps:
 
 if __name__ == "__main__":
     split = sys.argv[1] if len(sys.argv) > 1 else "test"
-    version = int(sys.argv[2]) if len(sys.argv) > 2 else 2
+    version = int(sys.argv[2]) if len(sys.argv) > 2 else DEFAULT_VERSION
     seen, share = entering_share(split, version)
     print(f"highway@{version} {split}: {seen} observed vehicle-steps, {share:.2f} % enter the ego's lane ahead "
           "within the horizon")

@@ -247,7 +247,7 @@ class GridConfig:
 
 
     def _validate_planner_options(self) -> None:
-        from capo.registry import PLANNERS, UnknownNameError, make_planner
+        from capo.registry import PLANNERS, UnknownNameError
 
         for name, options in self.planner_options.items():
             where = f"planner_options.{name}"
@@ -257,10 +257,7 @@ class GridConfig:
                 raise ConfigError(f"field {where!r}: {exc}") from None
             if not isinstance(options, Mapping):
                 raise ConfigError(f"field {where!r} must be a table, got {type(options).__name__}")
-            try:
-                make_planner(name, **options)
-            except (ValueError, TypeError) as exc:
-                raise ConfigError(f"field {where!r}: {exc}") from None
+            checked_planner(name, options, f"field {where!r}")
 
     def _validate_frontier(self) -> None:
         from capo.registry import OBJECTIVES, PLANNERS, PREDICTORS, UnknownNameError
@@ -370,6 +367,17 @@ def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+def checked_planner(name: str, options: Mapping[str, Any], where: str) -> Any:
+    """The planner ``name`` built with ``options``; a field it does not take (or a bad value) is a
+    :class:`ConfigError` that starts with ``where`` (the field or flag the options came from)."""
+    from capo.registry import make_planner
+
+    try:
+        return make_planner(name, **options)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``a.b=VALUE`` with VALUE a TOML literal (bare words are strings)."""
     if "=" not in text:
@@ -411,5 +419,5 @@ def load_grid_config(preset: str = "quick", overrides: Sequence[str] = ()) -> Gr
     return cfg
 
 
-__all__ = ["BASELINES", "ConfigError", "EvalConfig", "DiagnoseGridConfig", "FrontierGridConfig", "GridConfig", "build",
-           "parse_override", "preset_names", "load_grid_config"]
+__all__ = ["BASELINES", "ConfigError", "checked_planner", "EvalConfig", "DiagnoseGridConfig", "FrontierGridConfig",
+           "GridConfig", "build", "parse_override", "preset_names", "load_grid_config"]
