@@ -23,6 +23,13 @@ for planner in ${PLANNERS:-idm stopper mpc}; do
     python -m capo.cli grid --preset paper --out "$OUT" --workers "$WORKERS" "planners=[\"$planner\"]" "${HIGHWAY[@]}" \
       'frontier.cruise_speeds=[]' --quiet
 done
-[ -n "${PLANNERS:-}" ] && exit 0  # a partial call stops before the frontier
+if [ -n "${PLANNERS:-}" ]; then  # a partial call stops before the frontier
+  # Its grid call wrote tables and plots of its own planners only: rewrite them for the whole store.
+  for format in md:md latex:tex csv:csv json:json; do
+    python -m capo.cli table "$OUT" --format "${format%%:*}" > "$OUT/table.${format##*:}"
+  done
+  python -m capo.cli plot "$OUT" > /dev/null
+  exit 0
+fi
 /usr/bin/time -a -v -o "$OUT/time-frontier.txt" \
   python -m capo.cli grid --preset paper --out "$OUT" --workers "$WORKERS" "${HIGHWAY[@]}"
