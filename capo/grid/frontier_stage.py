@@ -81,9 +81,10 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
     ``extra_k_speeds``; baselines (``frontier.baselines`` the grid runs, default all) at their own K
     at every speed, the oracle also at each ``extra_k_oracle``; an arm named in ``extra_speeds``
     also at those speeds, at its own K (``"planner/objective"``) or at the K it names
-    (``"planner/objective@K"``). Order: the cells' own K before the
-    extra K, then planner, arm (the order of ``frontier.objectives``, then the baselines), seed and
-    speed, so that an interrupted run has the headline points first.
+    (``"planner/objective@K"``). Order: the headline points first (each cell's own K and the
+    learned arms' test-time K ``eval.k_learned``, which the value of foresight compares the
+    oracle at), then the other K; within each, planner, arm (the order of ``frontier.objectives``,
+    then the baselines), seed and speed, so that an interrupted run has the points that matter.
     """
     f = cfg.frontier
     if not f.cruise_speeds:
@@ -109,7 +110,8 @@ def plan_points(cfg: GridConfig, cells: Sequence[Cell]) -> list[FrontierTask]:
             for speed in sorted(speeds):
                 reuses = speed == limits[cell.scenario] and k == own and episodes == cell.eval.episodes
                 point = FrontierTask(cell, float(speed), int(k), episodes, reuses)
-                rank = (k != own, cfg.planners.index(cell.planner), arms.index(cell.objective), cell.seed, speed)
+                headline = k in (own, cell.eval.k_learned)
+                rank = (not headline, cfg.planners.index(cell.planner), arms.index(cell.objective), cell.seed, speed)
                 ranked.append((rank, point))
     return [p for _, p in sorted(ranked, key=lambda item: item[0])]
 
