@@ -14,7 +14,7 @@ from stores import copy_store
 from capo.grid.cells import cell_configs
 from capo.grid.config import ConfigError, load_grid_config
 from capo.grid.driver import run_grid
-from capo.grid.frontier_stage import FrontierTask, frontier_settings, frontier_task, plan_points, road_limit
+from capo.grid.frontier_stage import FrontierTask, _cell_k, frontier_settings, frontier_task, plan_points, road_limit
 from capo.store import ResultStore
 
 LIMIT = road_limit("jaywalk")
@@ -34,11 +34,6 @@ def frontier_grid(smoke_store):
     return smoke_store.path, load_grid_config("smoke"), smoke_store.summary
 
 
-def _own_k(point: FrontierTask) -> int:
-    cell = point.cell
-    return cell.eval.k_learned if cell.kind == "trained" else cell.eval.k_for(cell.objective)
-
-
 def test_plan_points_covers_each_arm_speed_and_k_in_headline_order():
     cfg = load_grid_config("smoke", WITH_ORACLE)
     points = plan_points(cfg, cell_configs(cfg))
@@ -50,7 +45,7 @@ def test_plan_points_covers_each_arm_speed_and_k_in_headline_order():
                    ("oracle", 12.0, 1, False), ("oracle", LIMIT, 1, False)}
     # The headline first: every cell's own K and the learned arms' K (the oracle's K = 1 points, the
     # value of foresight at one sample), then the other K (the learned arms' K = 2).
-    later = [p.k not in (p.cell.eval.k_learned, _own_k(p)) for p in points]
+    later = [p.k not in (p.cell.eval.k_learned, _cell_k(p.cell)) for p in points]
     assert later == sorted(later) and sum(later) == 2
     assert {(p.cell.objective, p.k) for p, is_later in zip(points, later) if is_later} == {("nll", 2), ("cf_max", 2)}
     assert [p.cell.objective for p in points[:2]] == ["nll", "nll"]
@@ -74,7 +69,7 @@ def test_extra_speeds_at_a_named_k_add_points_at_that_k_only():
         (p.cell.objective, p.cruise_speed, p.k) for p in plan_points(base, cell_configs(base))}
     assert extra == {("nll", 8.5, 3), ("oracle", 9.0, 1)}
     assert not any(p.reuses_cell for p in points if (p.cell.objective, p.k) == ("nll", 3))
-    later = [p.k not in (p.cell.eval.k_learned, _own_k(p)) for p in points]
+    later = [p.k not in (p.cell.eval.k_learned, _cell_k(p.cell)) for p in points]
     assert later == sorted(later)  # nll's K = 3 after the headline; the oracle's K = 1 is in it
     assert {(p.cell.objective, p.k) for p, is_later in zip(points, later) if is_later} == {
         ("nll", 2), ("nll", 3), ("cf_max", 2)}
